@@ -116,7 +116,68 @@ def test_gl_and_numpy_reference_agree(plain: Path) -> None:
     assert np.mean(diff <= 1) > 0.999
     assert np.mean(gl["seen"] == ref["seen"]) > 0.999
     assert np.mean(gl["contributors"][:, 0] == ref["contributors"][:, 0]) > 0.995
-    assert np.abs(gl["weights"] - ref["weights"]).max() < 0.1
+    # Weights where both see the vertex from as many views (a silhouette edge within GL's
+    # 1/256-pixel vertex snapping of a pixel centre can flip one view of a vertex).
+    same = gl["seen"] == ref["seen"]
+    assert np.abs(gl["weights"][same] - ref["weights"][same]).max() < 0.1
+
+
+def test_depth_proxy_is_close_to_the_mesh(plain: Path) -> None:
+    """The clustered proxy has about the faces asked for and lies within a voxel of the mesh."""
+    s = _surface(plain)
+    v, f, n = s["vertices"], s["faces"], s["normals"]
+    pv, pf, offset = colour.depth_proxy(v, f, n, 8_000)
+    assert 0.5 * 8_000 < len(pf) < 1.5 * 8_000
+    assert 0 < offset < VOXEL
+    assert pf.min() >= 0 and pf.max() < len(pv)
+    assert np.all(pv[np.unique(pf)] >= v.min(axis=0) - 1e-9) and np.all(pv[np.unique(pf)] <= v.max(axis=0) + 1e-9)
+    # each proxy vertex used lies within one cell of the mesh's surface
+    d, _i = cKDTree(v).query(pv[np.unique(pf)])
+    edge = np.median(np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)) * np.sqrt(len(f) / 8_000)
+    assert d.max() < edge * np.sqrt(3)
+    assert colour.depth_proxy(v, f, n, len(f))[1] is f  # small enough: the mesh itself
+
+
+def test_gl_depth_maps_match_the_reference_rasteriser(plain: Path) -> None:
+    """Depth maps rendered into the GL sampler's atlas (any row band) equal the NumPy ones."""
+    from worker.pipeline.colour_gl import GLSampler
+    from worker.pipeline.colour_np import NumpySampler
+
+    s = _surface(plain)
+    v, f, n = s["vertices"], s["faces"], s["normals"]
+    views = colour.select_views(
+        json.loads((plain / "frames" / "index.json").read_text())["frames"],
+        colour.read_model(plain / "calibration"),
+        4,
+        {},
+        plain / "frames",
+    )
+    gl, ref = GLSampler(v, f, v, n, 2), NumpySampler(v, f, v, n, 2)
+    try:
+        for j, view in enumerate(views):  # view j's depth map goes to band j (j views pending)
+            a, b = gl.depth_map(view.camera, view.pose), ref.depth_map(view.camera, view.pose)
+            gl.add_view(j, colour._read_frame(view), view.camera, view.pose, view.gain, 2 * VOXEL, ColourConfig())
+            covered = np.isfinite(a) & np.isfinite(b)
+            assert np.mean(np.isfinite(a) == np.isfinite(b)) > 0.999
+            assert covered.sum() > 0.05 * a.size
+            assert np.percentile(np.abs(a[covered] - b[covered]), 99.9) < 1e-4 * b[covered].max()
+        assert gl.results().seen.max() == len(views)
+    finally:
+        gl.release()
+
+
+def test_gl_batches_give_the_one_dispatch_result(plain: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The GL sampler samples its views in batches (one dispatch each): five views a batch (three
+    batches for twelve views) give the colours, counts and contributors of one batch."""
+    from worker.pipeline import colour_gl
+
+    _r, one = _colour(plain, backend="gl")
+    monkeypatch.setattr(colour_gl, "_BATCH", 5)
+    _r, five = _colour(plain, backend="gl")
+    np.testing.assert_array_equal(five["colors"], one["colors"])
+    np.testing.assert_array_equal(five["seen"], one["seen"])
+    np.testing.assert_array_equal(five["contributors"], one["contributors"])
+    np.testing.assert_allclose(five["weights"], one["weights"], atol=1e-6)
 
 
 def test_edge_test_keeps_the_background_out(plain: Path) -> None:

@@ -60,6 +60,10 @@ from worker.pipeline.workspace import read_json
 SURFACE_FILE = Path("surface") / "surface.npz"
 COLOUR_FILE = Path("colour") / "colour.npz"
 GAINS_FILE = Path("exposure") / "gains.json"
+_READERS = 2
+"""Threads decoding frames (PNG decoding is most of a frame's read time)."""
+_READ_AHEAD = 8
+"""Most frames decoded ahead of the sampler (memory: one decoded frame each)."""
 
 
 @dataclass(frozen=True)
@@ -136,20 +140,59 @@ def depth_proxy(
     max_faces: int,
 ) -> tuple[NDArray[np.float64], NDArray[np.integer], float]:
     """The mesh that depth maps are rendered from: the mesh itself when it has at most
-    ``max_faces`` faces (or ``max_faces`` is 0), else a vertex-clustered copy (Lindstrom 2000)
-    with about that many faces. Software rasterisers spend their time per triangle, and a mesh
-    finer than the pixels gains nothing from its extra triangles. Also returns the proxy's
-    offset from the mesh: the 99th percentile over vertices of the distance, along the
-    vertex normal, to its cluster's representative (added to the depth tolerance)."""
+    ``max_faces`` faces (or ``max_faces`` is 0), else a vertex-clustered copy (Rossignac & Borrel
+    1993, cells of edge e·√(F / max_faces), e the median edge) with about that many faces.
+    Software rasterisers spend their time per triangle, and a mesh finer than the pixels gains
+    nothing from its extra triangles. Each cell's representative minimises the summed quadrics
+    of its vertices' tangent planes (Lindstrom 2000's placement, with the (V, 3) unit vertex
+    ``normals`` as the planes instead of the faces': 12 bincounts instead of a face-quadric
+    product), regularised towards the cell's mean and clamped to the box of its vertices.
+    Also returns the proxy's offset from the mesh: the 99th percentile over vertices of the
+    distance, along the vertex normal, to its cell's representative (added to the depth
+    tolerance). Returns (P, 3) float64 vertices, (F', 3) int64 faces and the offset."""
     if max_faces <= 0 or len(faces) <= max_faces:
         return vertices, faces, 0.0
-    from worker.pipeline.mesh import cluster_mesh
-
-    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1)))
-    pv, pf, rep = cluster_mesh(vertices, faces, edge * np.sqrt(len(faces) / max_faces))
-    ok = rep >= 0
-    offset = np.abs(np.einsum("ij,ij->i", normals[ok], vertices[ok] - pv[rep[ok]]))
-    return pv, pf, float(np.percentile(offset, 99)) if len(offset) else 0.0
+    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1))) or 1.0
+    size = edge * np.sqrt(len(faces) / max_faces)
+    cell = np.floor((vertices - vertices.min(axis=0)) / size).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    first = np.ones(len(key), bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    starts = np.flatnonzero(first)
+    label = np.empty(len(key), np.int64)
+    label[order] = np.cumsum(first) - 1
+    n = len(starts)
+    # Quadric Σ (nᵢ·(x − xᵢ))² = xᵀ A x − 2 bᵀ x + c, A = Σ nᵢ nᵢᵀ, b = Σ nᵢ (nᵢ·xᵢ).
+    nrm = np.asarray(normals, np.float64)
+    offs = np.einsum("ij,ij->i", nrm, vertices)
+    a = np.empty((n, 3, 3))
+    for r in range(3):
+        for c in range(r, 3):
+            a[:, r, c] = a[:, c, r] = np.bincount(label, weights=nrm[:, r] * nrm[:, c], minlength=n)
+    b = np.stack([np.bincount(label, weights=nrm[:, r] * offs, minlength=n) for r in range(3)], axis=1)
+    count = np.bincount(label, minlength=n).astype(np.float64)
+    mean = (
+        np.stack([np.bincount(label, weights=vertices[:, r], minlength=n) for r in range(3)], axis=1) / count[:, None]
+    )
+    eps = 1e-3 * np.trace(a, axis1=1, axis2=2) / 3.0 + 1e-18  # (A + εI) x = b + ε mean
+    rep = np.linalg.solve(a + eps[:, None, None] * np.eye(3), (b + eps[:, None] * mean)[:, :, None])[:, :, 0]
+    sorted_v = vertices[order]
+    rep = np.clip(rep, np.minimum.reduceat(sorted_v, starts, axis=0), np.maximum.reduceat(sorted_v, starts, axis=0))
+    f = label[faces]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    s = np.sort(f, axis=1)
+    if n < 2**21:  # duplicates dropped; a sorted triple as one int64 key is far faster than rows
+        _u, keep = np.unique((s[:, 0] * n + s[:, 1]) * n + s[:, 2], return_index=True)
+    else:
+        _u, keep = np.unique(s, axis=0, return_index=True)
+    f = f[np.sort(keep)]
+    used = np.zeros(n, bool)
+    used[f.ravel()] = True
+    ok = used[label]  # vertices whose cell lost every face have no representative
+    offset = np.abs(np.einsum("ij,ij->i", nrm[ok], vertices[ok] - rep[label[ok]]))
+    return rep, f, float(np.percentile(offset, 99)) if len(offset) else 0.0
 
 
 def _read_frame(view: View) -> NDArray[np.uint8]:
@@ -195,13 +238,14 @@ def colour_vertices(
     progress: ProgressFn | None = None,
 ) -> Colouring:
     """Per-vertex colour as the weighted mean over the views that see each vertex (module
-    docstring); images are read from ``View.file`` (BGR, as cv2 reads them), the next one in a
-    background thread while the sampler works on the current one."""
+    docstring); images are read from ``View.file`` (BGR, as cv2 reads them), up to
+    ``_READ_AHEAD`` ahead by ``_READERS`` background threads while the sampler works."""
     k = max(min(cfg.contributors, len(views)), 1)
     unit_normals = np.asarray(normals, np.float64)
     timings = {"proxy": 0.0, "setup": 0.0, "read_wait": 0.0, "views": 0.0, "finish": 0.0}
-    pool = ThreadPoolExecutor(max_workers=1)
-    pending = pool.submit(_read_frame, views[0]) if views else None  # read while setting up
+    pool = ThreadPoolExecutor(max_workers=_READERS)
+    # Frames are decoded ahead (cv2 releases the GIL) while the proxy is built and the sampler works.
+    pending = [pool.submit(_read_frame, v) for v in views[:_READ_AHEAD]]
     sampler = None
     try:
         t0 = time.perf_counter()
@@ -212,9 +256,9 @@ def colour_vertices(
         timings["proxy"], timings["setup"] = t1 - t0, time.perf_counter() - t1
         for j, view in enumerate(views):
             t0 = time.perf_counter()
-            assert pending is not None
-            image = pending.result()
-            pending = pool.submit(_read_frame, views[j + 1]) if j + 1 < len(views) else None
+            image = pending.pop(0).result()
+            if j + _READ_AHEAD < len(views):
+                pending.append(pool.submit(_read_frame, views[j + _READ_AHEAD]))
             t1 = time.perf_counter()
             sampler.add_view(j, image, view.camera, view.pose, view.gain, tolerance, cfg)
             timings["read_wait"] += t1 - t0
