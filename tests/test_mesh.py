@@ -125,3 +125,20 @@ def test_empty_or_missing_volume_is_a_stage_error(tmp_path: Path) -> None:
     _write_volume(tmp_path, np.zeros((4, 4, 4), bool), np.eye(4))
     with pytest.raises(StageError, match="empty"):
         mesh.run(tmp_path, tmp_path, MeshConfig(), _noop)
+
+
+def test_open_floor_drops_only_the_cap_on_the_floor() -> None:
+    occ = np.zeros((12, 12, 12), bool)
+    occ[3:9, 3:9, 0:8] = True  # a block standing on the grid's floor
+    net = surface_net(occ)
+    opened, dropped = mesh.open_floor(net)
+    assert dropped > 0
+    topo = topology(opened.faces, len(opened.vertices))
+    assert topo["boundary_edges"] > 0 and topo["nonmanifold_edges"] == 0
+    kept_z = opened.vertices[np.unique(opened.faces), 2]
+    gone = np.setdiff1d(np.arange(len(net.faces)), np.flatnonzero(np.isin(net.faces, opened.faces).all(axis=1)))
+    assert np.all(net.vertices[net.faces[gone]][..., 2] < 0)  # only faces under the first layer went
+    assert kept_z.max() > 7  # the top and the sides stay
+    floating = np.zeros((12, 12, 12), bool)
+    floating[3:9, 3:9, 2:8] = True  # not on the floor: nothing to open
+    assert mesh.open_floor(surface_net(floating))[1] == 0

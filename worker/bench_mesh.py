@@ -7,16 +7,19 @@ Cases:
 * **surface_nets_sphere**: SurfaceNets (Gibson 1998) of a voxelised sphere of radius 104 voxels
   in a 212³ grid (≈ 408 k faces), best of three runs;
 * **synthetic_stele**: the whole pipeline ``ingest → … → export`` on ``video.mp4`` with the true
-  cameras (``--cameras gt/``), the carving box from ``gt/bbox.json`` grown by 10 % (its floor
-  just above the ground, z = 0, which the truth leaves open). The mesh is measured against
-  ``gt/mesh.ply`` (:func:`worker.pipeline.mesh_quality.compare_meshes`: accuracy p90 as % of the
-  box diagonal, completeness on ``gt/mesh_visible.ply``, F-score at 2 %; samples below the floor
-  of the box dropped), the vertex colours against ``gt/mesh_shaded.ply`` after one global gain
-  per channel (vertices some frame saw), with the exposure gains and without;
+  cameras (``--cameras gt/``) and the carve's own box, as a user's job gets it: from the tracks
+  triangulated by the imported cameras, standing on the ground plane found among them, its floor
+  two voxels above the ground, where the mesh is left open (the truth is open there too). The mesh
+  is measured against ``gt/mesh.ply`` (:func:`worker.pipeline.mesh_quality.compare_meshes`:
+  accuracy p90 as % of the box diagonal, completeness on ``gt/mesh_visible.ply``, F-score at 2 %;
+  samples of both surfaces below the box's floor dropped), the vertex colours against
+  ``gt/mesh_shaded.ply`` after one global gain per channel (vertices some frame saw), with the
+  exposure gains and without;
 * **stele_from_gt_volume**: the same mesh, colour and export stages over the true mesh voxelised
   on the same grid (what the last three stages do with a perfect carving), and over a finer
-  grid (360 voxels along z) whose mesh has ≈ 400 k faces, for the speed and size bars (SurfaceNets ≤ 1 s, colouring
-  ≤ 2 s, Draco GLB ≤ 3 bytes per face).
+  grid (360 voxels along z, over ``gt/bbox.json`` grown by 10 %, floor just above the ground) whose
+  mesh has ≈ 400 k faces, for the speed and size bars (SurfaceNets ≤ 1 s, colouring ≤ 2 s, Draco
+  GLB ≤ 3 bytes per face).
 """
 
 from __future__ import annotations
@@ -75,16 +78,15 @@ def sphere_case() -> dict[str, Any]:
     }
 
 
-def pipeline_workspace(root: Path, stele: Path, box: tuple[list[float], list[float]]) -> dict[str, Any]:
-    """Run ``ingest … carve`` on the stele video with its true cameras into ``root``; returns
-    each stage's wall time (of its last real run) and, if a stage failed, its error."""
+def pipeline_workspace(root: Path, stele: Path) -> dict[str, Any]:
+    """Run ``ingest … carve`` on the stele video with its true cameras into ``root`` (the box from
+    the tracks triangulated by them, standing on the ground found among them, as a user's job gets
+    it); returns each stage's wall time (of its last real run) and, if a stage failed, its error."""
     ws = Workspace(root)
     if not ws.input_dir.exists():  # a kept workspace (--work) is reused: done stages are skipped
         import_source(stele / "video.mp4", ws.input_dir)
         import_known_cameras(stele / "gt", ws.input_dir)
-    options = JobOptions.model_validate(
-        {"crosscheck": {"enabled": False}, "carve": {"box_min": box[0], "box_max": box[1]}}
-    )
+    options = JobOptions.model_validate({"crosscheck": {"enabled": False}})
     out: dict[str, Any] = {"stage_wall_s": {}}
     for name in STAGE_NAMES[: STAGE_NAMES.index("carve") + 1]:
         try:
@@ -112,19 +114,29 @@ def gt_volume(
 ) -> None:
     """``carve/volume.npz`` in ``folder``: the true mesh voxelised on the grid of the volume
     ``like`` (or, without one, on ``res`` voxels along the box's longest axis)."""
+    vertices = np.asarray(truth[0], np.float64)
+    extra: dict[str, Any] = {}
     if like is not None:
         with np.load(like) as z:
             world = np.asarray(z["world_from_voxel"], np.float64)
             shape = tuple(int(s) for s in z["occupancy"].shape)
+            if "box_from_world" in z.files:  # a box standing on the ground: voxelise in its frame
+                rotation = np.asarray(z["box_from_world"], np.float64)
+                vertices = vertices @ rotation.T
+                extra = {k: z[k] for k in ("box_from_world", "floor_on_ground") if k in z.files}
     else:
         lo, hi = np.array(box[0]), np.array(box[1])
         size = float(np.max(hi - lo)) / res
         shape = tuple(int(s) for s in np.ceil((hi - lo) / size))
         world = np.diag([size, size, size, 1.0])
         world[:3, 3] = lo + 0.5 * size
-    occ = voxelise(truth[0], truth[1], world[:3, 3], float(world[0, 0]), shape)  # type: ignore[arg-type]
+    size = float(np.linalg.norm(world[:3, 0]))
+    origin = world[:3, 3]  # the centre of voxel (0, 0, 0), world
+    if extra:
+        origin = np.asarray(extra["box_from_world"], np.float64) @ origin
+    occ = voxelise(vertices, truth[1], origin, size, shape)  # type: ignore[arg-type]
     (folder / "carve").mkdir(parents=True, exist_ok=True)
-    np.savez(folder / "carve" / "volume.npz", occupancy=occ, world_from_voxel=world)
+    np.savez(folder / "carve" / "volume.npz", occupancy=occ, world_from_voxel=world, **extra)
 
 
 def last_stages(folder: Path, stele: Path, floor_z: float, exposure_off: bool = True) -> dict[str, Any]:
@@ -190,27 +202,41 @@ def stele_cases(stele: Path, work: Path) -> dict[str, Any]:
     bbox = read_json(stele / "gt" / "bbox.json")
     lo, hi = np.array(bbox["min"]), np.array(bbox["max"])
     pad = 0.1 * (hi - lo)
-    floor_z = 0.004  # just above the ground: the carved solid is closed there, the truth is open
-    box = ([*(lo - pad)[:2].tolist(), floor_z], (hi + pad).tolist())
+    dense_floor = 0.004  # the dense case's box: just above the ground, closed there (the truth is open)
+    box = ([*(lo - pad)[:2].tolist(), dense_floor], (hi + pad).tolist())
     root = work / "workspace"
-    out: dict[str, Any] = {"box": box}
+    out: dict[str, Any] = {}
     t0 = time.perf_counter()
-    out["pipeline"] = pipeline_workspace(root, stele, box)
+    out["pipeline"] = pipeline_workspace(root, stele)
     out["pipeline"]["until_carve_s"] = round(time.perf_counter() - t0, 2)
     gt_v, gt_f, _ = load_ply(stele / "gt" / "mesh.ply")
     volume = root / "carve" / "volume.npz"
+    floor_z = dense_floor + 0.01
     if volume.is_file():
+        carve_report = read_json(root / "reports" / "carve.json")
+        figures = carve_report.get("figures", carve_report)
+        out["box"] = {
+            k: figures.get(k) for k in ("box_source", "box_min", "box_max", "box_from_world", "ground", "grid")
+        }
+        if figures.get("ground"):
+            # the floor's height above the ground found (whose normal is the truth's z within 0.1°):
+            # the truth below it cannot be carved, and is left out of both surfaces' samples
+            floor_z = float(figures["box_min"][2]) - float(figures["ground"]["offset"])
         folder = case_folder(work, "carved", root)
         (folder / "carve").symlink_to(root / "carve")
         try:
-            out["carved"] = last_stages(folder, stele, floor_z + 0.01)
+            out["carved"] = last_stages(folder, stele, floor_z)
         except StageError as e:
             out["carved"] = {"error": str(e)}
         print(json.dumps({"carved": out["carved"].get("geometry", out["carved"])}, default=str)[:2000])
-    for name, like, res in (("gt_volume", volume if volume.is_file() else None, 200), ("gt_volume_dense", None, 360)):
+    out["floor_z"] = floor_z
+    for name, like, res, fz in (
+        ("gt_volume", volume if volume.is_file() else None, 200, floor_z),
+        ("gt_volume_dense", None, 360, dense_floor + 0.01),
+    ):
         folder = case_folder(work, name, root)
         gt_volume(folder, (gt_v, gt_f), like, box, res)
-        out[name] = last_stages(folder, stele, floor_z + 0.01, exposure_off=name == "gt_volume")
+        out[name] = last_stages(folder, stele, fz, exposure_off=name == "gt_volume")
         print(json.dumps({name: out[name]["geometry"]}, default=str)[:2000])
     return out
 

@@ -8,7 +8,9 @@ Steps:
 1. **Volume** (:mod:`~worker.pipeline.carving.volume`): the box from the options
    (``box_min``/``box_max``, world coordinates), else from the sparse points of the calibration
    (robust percentiles plus a margin), else the region all cameras look at; ``resolution`` cubic
-   voxels along its longest axis.
+   voxels along its longest axis. With ``ground: auto`` a box from the points stands on the
+   ground plane found among them (:mod:`~worker.pipeline.carving.ground`): its axes follow the
+   ground and the object, its floor is ``ground_clearance`` voxels above the ground.
 2. **Views** (:mod:`~worker.pipeline.carving.views`): ``views`` posed frames spread evenly over
    the camera path, with their exposure gains (``exposure/gains.json``; all 1 without it), which
    multiply the colours before every histogram.
@@ -27,8 +29,10 @@ Output ``carve/volume.npz`` (``numpy.load``):
 ``occupancy``        (X, Y, Z) uint8   1 = solid
 ``world_from_voxel`` (4, 4) float64    voxel index (i, j, k, 1) of a voxel's centre → world
 ``voxel_size``       () float64        side of a voxel, world units
-``box_min``          (3,) float64      lower corner of the voxel grid (world)
+``box_min``          (3,) float64      lower corner of the voxel grid (box frame)
 ``box_max``          (3,) float64      upper corner, ``box_min + (X, Y, Z) · voxel_size``
+``box_from_world``   (3, 3) float64    rotation world → box frame (identity: world axes)
+``floor_on_ground``  () bool           the box's floor is a cut just above the ground plane
 ``views``            (V,) int64        frame indices of the colour-test views
 ==================== ================= ======================================================
 """
@@ -37,6 +41,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,11 +49,19 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.pipeline.carving.ground import GroundPlane, box_from_ground, find_ground
 from worker.pipeline.carving.silhouette import background_is_dark, object_mask
 from worker.pipeline.carving.sweep import AXES, CarveBackend, KernelParams, choose_axis, run_sweeps
 from worker.pipeline.carving.threshold import offset_contrast
 from worker.pipeline.carving.views import CarveView, evenly_spaced, select_views
-from worker.pipeline.carving.volume import Grid, box_from_points, box_from_views, grid_for_box, object_points
+from worker.pipeline.carving.volume import (
+    Grid,
+    box_from_points,
+    box_from_views,
+    closest_point_to_axes,
+    grid_for_box,
+    object_points,
+)
 from worker.pipeline.colmap_io import Model, read_text
 from worker.pipeline.configs.carve import CarveConfig
 from worker.pipeline.runner import StageError
@@ -167,26 +180,83 @@ def load_images(root: Path, index: dict[str, Any], views: Sequence[CarveView]) -
     return images
 
 
-def carving_grid(cfg: CarveConfig, model: Model, views: Sequence[CarveView]) -> tuple[Grid, str]:
-    """The voxel grid and where its box came from (``options``, ``points`` or ``views``)."""
+@dataclass(frozen=True)
+class BoxFrame:
+    """Where the carving grid lies: ``grid`` in the box frame, ``box_from_world`` (3, 3) the
+    rotation into it (identity for an axis-aligned box), where the box came from, and the ground
+    found under the object (``None``: none used)."""
+
+    grid: Grid
+    box_from_world: NDArray[np.float64]
+    source: str
+    ground: GroundPlane | None = None
+
+    def world_from_voxel(self) -> NDArray[np.float64]:
+        """(4, 4) float64: voxel index (i, j, k, 1) of a voxel's centre → world (x, y, z, 1)."""
+        world_from_box = np.eye(4)
+        world_from_box[:3, :3] = self.box_from_world.T
+        return world_from_box @ self.grid.world_from_voxel()
+
+    def views(self, views: Sequence[CarveView]) -> list[CarveView]:
+        """``views`` with their poses as cam_from_box (``R · box_from_worldᵀ``; no translation)."""
+        return [replace(v, R=v.R @ self.box_from_world.T) for v in views]
+
+
+def carving_grid(cfg: CarveConfig, model: Model, views: Sequence[CarveView]) -> BoxFrame:
+    """The voxel grid: from the options (world axes), else from the sparse points (on the ground
+    when ``cfg.ground`` finds it, :mod:`~worker.pipeline.carving.ground`), else the region all
+    cameras look at."""
+    eye = np.eye(3)
     if cfg.box_min is not None and cfg.box_max is not None:
-        return grid_for_box(cfg.box_min, cfg.box_max, cfg.resolution), "options"
+        return BoxFrame(grid_for_box(cfg.box_min, cfg.box_max, cfg.resolution), eye, "options")
     points = np.array([p.xyz for p in model.points.values()]).reshape(-1, 3)
+    centres, axes = [v.centre for v in views], [v.axis for v in views]
     if len(points) >= 4:
         try:
+            near = points
             if cfg.box_object_fraction is not None and len(views) >= 2:
-                points = object_points(
-                    points, [v.centre for v in views], [v.axis for v in views], cfg.box_object_fraction
-                )
-            lo, hi = box_from_points(points, cfg.box_percentile, cfg.box_margin)
-            return grid_for_box(lo, hi, cfg.resolution), "points"
+                near = object_points(points, centres, axes, cfg.box_object_fraction)
+            if cfg.ground == "auto" and len(views) >= 3:
+                frame = grid_on_ground(cfg, points, near, centres, axes)
+                if frame is not None:
+                    return frame
+            lo, hi = box_from_points(near, cfg.box_percentile, cfg.box_margin)
+            return BoxFrame(grid_for_box(lo, hi, cfg.resolution), eye, "points")
         except ValueError:
             pass
     try:
-        lo, hi = box_from_views([v.centre for v in views], [v.axis for v in views], [v.half_fov for v in views])
+        lo, hi = box_from_views(centres, axes, [v.half_fov for v in views])
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise StageError(f"no box: give carve.box_min/box_max (no usable sparse points, and {exc})") from exc
-    return grid_for_box(lo, hi, cfg.resolution), "views"
+    return BoxFrame(grid_for_box(lo, hi, cfg.resolution), eye, "views")
+
+
+def grid_on_ground(
+    cfg: CarveConfig,
+    points: NDArray[np.float64],
+    near: NDArray[np.float64],
+    centres: Sequence[NDArray[np.float64]],
+    axes: Sequence[NDArray[np.float64]],
+) -> BoxFrame | None:
+    """The box standing on the ground plane of the sparse ``points`` (N, 3), over the object points
+    ``near`` (K, 3) above it, its floor ``cfg.ground_clearance`` voxels over the ground; ``None``
+    when no ground plane is found or no object points stand above it."""
+    target = closest_point_to_axes(centres, axes)
+    scale = float(np.median(np.linalg.norm(np.asarray(centres) - target, axis=1)))
+    tolerance = cfg.ground_tolerance * scale
+    ground = find_ground(points, centres, axes, tolerance)
+    if ground is None:
+        return None
+    above = near[ground.height(near) > 2.0 * tolerance]
+    if len(above) < 4:
+        return None
+    rotation = box_from_ground(ground, above)
+    lo, hi = box_from_points(above @ rotation.T, cfg.box_percentile, cfg.box_margin)
+    lo[2] = ground.offset  # the object stands on the ground: the box reaches down to it …
+    size = float(np.max(hi - lo)) / cfg.resolution
+    # … and its floor stays clear of the ground (the colour test cannot carve what rests on it)
+    lo[2] = ground.offset + cfg.ground_clearance * size
+    return BoxFrame(grid_for_box(lo, hi, cfg.resolution), rotation, "points on the ground", ground)
 
 
 # --------------------------------------------------------------------------------------------
@@ -258,7 +328,9 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
     posed = posed_views(index, model, gains)
     if len(posed) < 2:
         raise StageError(f"{len(posed)} frames have a pose in calibration/: need at least 2 to carve")
-    grid, box_source = carving_grid(cfg, model, posed)
+    frame = carving_grid(cfg, model, posed)
+    grid = frame.grid
+    posed = frame.views(posed)
     ordered = index.get("source") == "video"
     sharpness = [float(f.get("blur") or 0.0) for f in index["frames"]]
     chosen = select_views([v.centre for v in posed], cfg.views, ordered, [sharpness[v.index] for v in posed])
@@ -289,7 +361,7 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         progress(min(0.95, 0.1 + 0.85 * n / cfg.max_sweeps), f"sweep {n}: {carved} voxels carved")
 
     t_carve = time.perf_counter()
-    log = run_sweeps(backend, axis, cfg.max_sweeps, cfg.alternate, on_sweep)
+    log = run_sweeps(backend, axis, cfg.max_sweeps, cfg.alternate, on_sweep, cfg.min_carved_fraction)
     t_done = time.perf_counter()
     occupancy = backend.occupancy()
 
@@ -298,7 +370,9 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
     np.savez_compressed(
         dest / "volume.npz",
         occupancy=occupancy,
-        world_from_voxel=grid.world_from_voxel(),
+        world_from_voxel=frame.world_from_voxel(),
+        box_from_world=frame.box_from_world,
+        floor_on_ground=np.bool_(frame.ground is not None),
         voxel_size=np.float64(grid.voxel_size),
         box_min=grid.box_min,
         box_max=grid.box_max,
@@ -313,7 +387,9 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         "voxel_size": grid.voxel_size,
         "box_min": grid.box_min.tolist(),
         "box_max": grid.box_max.tolist(),
-        "box_source": box_source,
+        "box_source": frame.source,
+        "box_from_world": frame.box_from_world.round(8).tolist(),
+        "ground": frame.ground.report() if frame.ground is not None else None,
         "views": [v.name for v in views],
         "view_indices": [v.index for v in views],
         "exposure_gains": have_gains,

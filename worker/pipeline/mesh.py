@@ -40,7 +40,7 @@ Output: ``surface/surface.npz``:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -277,6 +277,17 @@ def surface_net(
     return SurfaceNet(vertices=v, faces=triangulate(q, v), cube_min=cube_min, moved=moved, added_voxels=added)
 
 
+def open_floor(net: SurfaceNet) -> tuple[SurfaceNet, int]:
+    """``net`` without the faces that close it on the grid's floor (z index 0): those whose three
+    nodes lie in the cubes between the empty padding layer under the grid and its first layer.
+    When the carving box stands on the ground these are the cut through the object's foot, no
+    surface of it (a stele or a column base has no visible underside). Returns the net with its
+    unused nodes kept (so node indices stay valid) and the number of faces dropped."""
+    under = net.cube_min[:, 2] <= -1.0
+    cap = np.all(under[net.faces], axis=1)
+    return replace(net, faces=net.faces[~cap]), int(cap.sum())
+
+
 def triangulate(quads: NDArray[np.int32], vertices: NDArray[np.float64]) -> NDArray[np.int32]:
     """(2Q, 3) int32 triangles of (Q, 4) quads, each split along its shorter diagonal; the
     corner order (orientation) is kept."""
@@ -465,7 +476,7 @@ def _representatives(
 # the stage
 
 
-def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], float]:
+def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], float, bool]:
     path = root / VOLUME_FILE
     if not path.is_file():
         raise StageError(f"no carved volume at {VOLUME_FILE} (run the carve stage first)")
@@ -476,17 +487,18 @@ def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], fl
         occ = np.asarray(z["occupancy"]).astype(bool)
         world = np.asarray(z["world_from_voxel"], dtype=np.float64)
         voxel = float(z["voxel_size"]) if "voxel_size" in z.files else float(np.cbrt(abs(np.linalg.det(world[:3, :3]))))
+        on_ground = bool(z["floor_on_ground"]) if "floor_on_ground" in z.files else False
     if occ.ndim != 3 or world.shape != (4, 4):
         raise StageError(f"{VOLUME_FILE}: occupancy must be (X, Y, Z) and world_from_voxel (4, 4)")
     if not occ.any():
         raise StageError("the carved volume is empty: nothing to mesh (was everything carved away?)")
-    return occ, world, voxel
+    return occ, world, voxel, on_ground
 
 
 def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[str, Any]:
     """Mesh ``carve/volume.npz`` into ``surface/surface.npz`` (see the module docstring)."""
     t0 = time.perf_counter()
-    occ, world, voxel = _load_volume(root)
+    occ, world, voxel, on_ground = _load_volume(root)
     progress(0.05, f"volume {occ.shape[0]}×{occ.shape[1]}×{occ.shape[2]}, {int(occ.sum())} solid voxels")
     occ, dropped_components, dropped_voxels = drop_small_components(occ, cfg.min_component_fraction)
     t1 = time.perf_counter()
@@ -499,6 +511,9 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
         progress(0.7, f"resampling the volume for at most {cfg.max_faces} faces (now {faces_full})")
         net, scale = coarsened_net(occ, cfg.max_faces, faces_full, cfg)
         voxel *= float(np.mean(scale))
+    floor_faces = 0
+    if on_ground and cfg.open_at_ground:
+        net, floor_faces = open_floor(net)
     world_from_net = world[:3, :3] * scale[None, :]
     vertices = net.vertices @ world_from_net.T + world[:3, 3]
     faces = net.faces
@@ -526,6 +541,8 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
         "vertices": len(vertices),
         "faces": len(faces),
         "faces_full_resolution": faces_full,
+        "open_at_ground": on_ground and cfg.open_at_ground,
+        "floor_faces_dropped": floor_faces,
         "resampled_by": [round(float(x), 4) for x in scale],
         "voxel_size": voxel,
         "last_iteration_max_move_voxels": round(net.moved, 6),

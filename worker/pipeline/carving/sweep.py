@@ -119,12 +119,15 @@ class SweepLog:
     axis: int
     sweeps: list[dict[str, Any]] = field(default_factory=list)
     converged: bool = False
+    stopped_early: bool = False
+    """Stopped by ``min_carved_fraction`` (a sweep carved a few voxels), not by a sweep that carved none."""
 
     def report(self) -> dict[str, Any]:
         return {
             "sweep_axis": AXES[self.axis],
             "sweeps": len(self.sweeps),
             "converged": self.converged,
+            "stopped_early": self.stopped_early,
             "carved_per_sweep": [s["carved"] for s in self.sweeps],
             "tested_per_sweep": [s["tested"] for s in self.sweeps],
             "time_per_sweep_s": [s["time_s"] for s in self.sweeps],
@@ -138,11 +141,14 @@ def run_sweeps(
     max_sweeps: int,
     alternate: bool,
     progress: Callable[[int, int], None] | None = None,
+    min_carved_fraction: float = 0.0,
 ) -> SweepLog:
-    """Sweep until a sweep carves nothing or ``max_sweeps`` were done. ``progress(sweep, carved)``
-    is called after each sweep."""
+    """Sweep until a sweep carves nothing — or fewer than ``min_carved_fraction`` of the solid
+    voxels it started from (0: the paper's rule, until the volume stops changing) — or
+    ``max_sweeps`` were done. ``progress(sweep, carved)`` is called after each sweep."""
     log = SweepLog(axis=axis)
     direction = 1
+    solid = backend.solid_count() if min_carved_fraction > 0 else 0
     for n in range(max_sweeps):
         t0 = time.perf_counter()
         if n == 0 or not alternate:
@@ -161,6 +167,11 @@ def run_sweeps(
         if n_carved == 0:
             log.converged = True
             break
+        if n_carved < min_carved_fraction * solid:
+            log.converged = True
+            log.stopped_early = True
+            break
+        solid -= n_carved
         if alternate:
             direction = -direction
     return log

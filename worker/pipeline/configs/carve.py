@@ -39,6 +39,21 @@ class CarveConfig(StageConfig):
     camera distance of the point where the optical axes converge (the ground and background around
     an object carry points too). ``null``: all points."""
 
+    ground: Literal["auto", "off"] = "auto"
+    """``auto``: when the sparse points show a ground plane under the object (RANSAC among planes
+    near-perpendicular to the camera path's up direction), the box from the points stands on it —
+    z along the ground's normal, x along the object's longest horizontal extent, the floor
+    ``ground_clearance`` voxels above the ground — so the mesh ends at the ground and comes out
+    upright; ``off``: a box along the world axes over the points. Ignored with ``box_min``/``box_max``."""
+
+    ground_clearance: float = Field(2.0, ge=0.0, le=50.0)
+    """Height of the box's floor above the ground plane, in voxels: the colour test cannot carve the
+    voxels resting on a textured ground, which every view sees alike through them."""
+
+    ground_tolerance: float = Field(0.005, gt=0.0, le=0.2)
+    """A sparse point lies on the ground when within this fraction of the median camera distance
+    (to the point the cameras look at) of the plane."""
+
     # ---- the views -----------------------------------------------------------------------
     views: int = Field(24, ge=2, le=32)
     """Frames used for the colour-consistency test, chosen for even coverage of the camera path
@@ -122,6 +137,12 @@ class CarveConfig(StageConfig):
 
     max_sweeps: int = Field(80, ge=1, le=10_000)
     """Stop after this many sweeps even if voxels were still carved in the last one."""
+
+    min_carved_fraction: float = Field(0.001, ge=0.0, lt=1.0)
+    """Also stop once a sweep carves fewer than this fraction of the solid voxels (0: the paper's
+    rule, sweep until a sweep carves nothing). The last sweeps of a long carve each take a few
+    voxels off the surface for the time of a full sweep (synthetic_stele, true cameras: 52 sweeps
+    to a standstill, 44 with 0.001, the same F-score at 2 %: 80.5 / 80.6 %)."""
 
     # ---- the optional visual-hull pre-carve ----------------------------------------------
     silhouette: Literal["auto", "on", "off"] = "auto"
