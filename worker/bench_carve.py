@@ -1,7 +1,8 @@
 """``make bench`` (carve): the carve stage with true cameras, timed, with the silhouette and
-occupancy measures; writes one JSON file.
+occupancy measures, and end to end from the ring videos with our own cameras; writes one JSON file.
 
     python -m worker.bench_carve --out bench/carve.json [--datasets ../shared/datasets]
+        [--only templeRing|dinoRing|stele|templeRing-video|dinoRing-video] [--own-cameras]
 
 Cases:
 
@@ -16,7 +17,17 @@ Cases:
   gains (with and without them; and with the histogram test alone, and stricter partner
   fractions), the box of gt/bbox.json grown by 10 % (floor just above the
   ground): the share of the true surface (gt/mesh_visible.ply vertices) inside or next to a solid
-  voxel, and the share of the volume's surface voxels within two voxels of the true surface.
+  voxel, and the share of the volume's surface voxels within two voxels of the true surface;
+* **own cameras** (``--own-cameras`` runs only these): templeRing/temple_ring.mp4 and
+  dinoRing/dino_ring.mp4 through the pipeline's own stages ``ingest → track → calibrate`` (our
+  self-calibration, no ``--cameras``) ``→ crosscheck`` (off) ``→ exposure → carve`` (default
+  options: box from the sparse points, silhouette pre-carve auto) ``→ mesh``, by
+  :func:`worker.pipeline.runner.run_stage`; the mesh (``surface/surface.npz``) and the volume are
+  projected with OUR calibrated cameras (``calibration/``) into every registered frame and
+  compared with its object mask (mesh and cameras share one frame: no alignment). For
+  comparison, the same decoded video frames with the TRUE cameras (``temple_ring_video_par.txt``,
+  whose 16 frames rotated 180° carry their own principal point; ``dinoR_par.txt``), carved in the
+  README box grown by 10 % and meshed the same way.
 """
 
 from __future__ import annotations
@@ -28,21 +39,26 @@ import platform
 import shutil
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline import carve, exposure
+from worker.pipeline import carve, exposure, mesh
 from worker.pipeline.camera_import import import_cameras
-from worker.pipeline.carving.render import silhouette_scores
+from worker.pipeline.carving.render import SilhouetteRenderer, volume_silhouettes
+from worker.pipeline.carving.views import CarveView
 from worker.pipeline.carving.volume import Grid
-from worker.pipeline.colmap_io import write_text
+from worker.pipeline.colmap_io import read_model, write_text
+from worker.pipeline.configs import JobOptions
 from worker.pipeline.configs.carve import CarveConfig
 from worker.pipeline.configs.exposure import ExposureConfig
+from worker.pipeline.configs.mesh import MeshConfig
 from worker.pipeline.inputs import import_source
-from worker.pipeline.runner import run_stage
+from worker.pipeline.registry import STAGE_NAMES
+from worker.pipeline.runner import StageError, run_stage
 from worker.pipeline.workspace import Workspace, read_json
 
 STELE_RESOLUTION = 160
@@ -64,6 +80,16 @@ RINGS: dict[str, tuple[str, str, tuple[tuple[float, float, float], tuple[float, 
         ((-0.021897, 0.021126, -0.017845), (0.050897, 0.108227, 0.055495)),
     ),
 }
+
+# name → video, true cameras of its decoded frames (both relative to the datasets folder)
+VIDEOS: dict[str, tuple[str, str]] = {
+    "templeRing": ("templeRing/temple_ring.mp4", "templeRing/temple_ring_video_par.txt"),
+    "dinoRing": ("dinoRing/dino_ring.mp4", "dinoRing/dinoR_par.txt"),
+}
+
+
+def _noop(_fraction: float, _message: str) -> None:
+    return None
 
 
 def gt_workspace(root: Path, source: Path, par: Path) -> None:
@@ -97,33 +123,95 @@ def fitted_box(
     return tuple((centre - half).tolist()), tuple((centre + half).tolist())
 
 
-def measure(root: Path, out: Path) -> dict[str, Any]:
-    """Silhouette IoU of ``out/carve/volume.npz`` in every posed frame of the workspace ``root``
-    (all frames, and the frames the colour test did not use)."""
-    vol = np.load(out / "carve" / "volume.npz")
-    occupancy = vol["occupancy"]
-    grid = Grid(vol["box_min"], float(vol["voxel_size"]), tuple(int(d) for d in occupancy.shape))  # type: ignore[arg-type]
+def posed_frames(root: Path) -> tuple[list[CarveView], list[NDArray[np.uint8]]]:
+    """Every frame of the workspace ``root`` with a pose in ``calibration/`` (world frame, unit
+    gains) and its (H, W, 3) uint8 BGR image."""
     index = carve.read_frames(root)
     views = carve.posed_views(index, carve.read_calibration(root), np.ones((len(index["frames"]), 3)))
-    images = carve.load_images(root, index, views)
-    scores = silhouette_scores(occupancy, grid, views, images, EVAL_THRESHOLD)
-    used = set(vol["views"].tolist())
+    return views, carve.load_images(root, index, views)
+
+
+def mask_scores(silhouettes: list[NDArray[np.bool_]], images: list[NDArray[np.uint8]]) -> list[float]:
+    """IoU per view of the (H, W) bool ``silhouettes`` with the object masks of the BGR ``images``
+    (:func:`~worker.pipeline.carving.silhouette.object_mask` at :data:`EVAL_THRESHOLD`: threshold
+    on the dark background, largest component, holes filled)."""
+    from worker.pipeline.carving.silhouette import iou, object_mask
+
+    return [iou(s, object_mask(im, EVAL_THRESHOLD)) for s, im in zip(silhouettes, images, strict=True)]
+
+
+def score_figures(scores: list[float], views: list[CarveView], used: set[int], prefix: str = "") -> dict[str, Any]:
+    """Mean and min of the per-view ``scores``, the mean over the views whose frame index is not
+    in ``used`` (those the colour test did not see), and the three worst views."""
     held = [s for v, s in zip(views, scores, strict=True) if v.index not in used]
+    worst = sorted(zip(scores, (v.name for v in views), strict=True))[:3]
     return {
-        "iou_mean": round(float(np.mean(scores)), 4),
-        "iou_min": round(float(np.min(scores)), 4),
-        "iou_mean_held_out": round(float(np.mean(held)), 4) if held else None,
-        "frames": len(scores),
+        f"{prefix}iou_mean": round(float(np.mean(scores)), 4),
+        f"{prefix}iou_min": round(float(np.min(scores)), 4),
+        f"{prefix}iou_mean_held_out": round(float(np.mean(held)), 4) if held else None,
+        f"{prefix}iou_worst": [[name, round(score, 4)] for score, name in worst],
     }
 
 
-def carve_case(root: Path, cfg: CarveConfig) -> dict[str, Any]:
-    """Run the carve stage function on ``root`` with ``cfg``; report figures plus the measure."""
+def volume_silhouettes_world(volume: Path, views: list[CarveView]) -> list[NDArray[np.bool_]]:
+    """(H, W) bool silhouettes of the solid voxels of ``volume`` (a ``carve/volume.npz``) in the
+    world-frame ``views``: the grid lies in the box frame, so the views are turned into it
+    (cam_from_box = cam_from_world · box_from_worldᵀ)."""
+    with np.load(volume) as vol:
+        occupancy = vol["occupancy"]
+        grid = Grid(vol["box_min"], float(vol["voxel_size"]), tuple(int(d) for d in occupancy.shape))  # type: ignore[arg-type]
+        box_from_world = np.asarray(vol["box_from_world"], np.float64) if "box_from_world" in vol.files else np.eye(3)
+    boxed = [replace(v, R=v.R @ box_from_world.T) for v in views]
+    return volume_silhouettes(occupancy, grid, boxed)
+
+
+def mesh_silhouettes(surface: Path, views: list[CarveView]) -> list[NDArray[np.bool_]]:
+    """(H, W) bool silhouettes of the triangle mesh ``surface`` (a ``surface/surface.npz``, world
+    frame) in ``views``, rasterised by :class:`~worker.pipeline.carving.render.SilhouetteRenderer`
+    (each triangle passed as a quad whose last corner repeats its third: the quad's second
+    triangle is degenerate and covers no pixel)."""
+    with np.load(surface) as z:
+        vertices, faces = np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int64)
+    if not views:
+        return []
+    quads = vertices[faces[:, [0, 1, 2, 2]]].astype(np.float32)  # (F, 4, 3)
+    renderer = SilhouetteRenderer(quads, views[0].width, views[0].height)
+    try:
+        return [renderer.render(v) for v in views]
+    finally:
+        renderer.release()
+
+
+def measure(root: Path, out: Path, per_frame: bool = False) -> dict[str, Any]:
+    """Silhouette IoU of ``out/carve/volume.npz`` in every posed frame of the workspace ``root``
+    (all frames, and the frames the colour test did not use); with ``out/surface/surface.npz``
+    also that of the mesh (``mesh_`` figures); ``per_frame``: the mesh's (else the volume's) IoU
+    of every frame too (``iou_per_frame``, by frame name)."""
+    views, images = posed_frames(root)
+    with np.load(out / "carve" / "volume.npz") as vol:
+        used = set(vol["views"].tolist())
+    scores = mask_scores(volume_silhouettes_world(out / "carve" / "volume.npz", views), images)
+    result = {**score_figures(scores, views, used), "frames": len(scores)}
+    if (out / "surface" / "surface.npz").is_file():
+        mesh_scores = mask_scores(mesh_silhouettes(out / "surface" / "surface.npz", views), images)
+        result |= score_figures(mesh_scores, views, used, "mesh_")
+        scores = mesh_scores
+    if per_frame:
+        result["iou_per_frame"] = {v.name: round(x, 4) for v, x in zip(views, scores, strict=True)}
+    return result
+
+
+def carve_case(root: Path, cfg: CarveConfig, with_mesh: bool = False) -> dict[str, Any]:
+    """Run the carve stage function on ``root`` with ``cfg`` (and, ``with_mesh``, the mesh stage
+    function on its volume, default options, and the IoU of every frame); report figures plus the
+    measure."""
     out = root / ".staging" / "carve-bench"
     shutil.rmtree(out, ignore_errors=True)
     t0, c0 = time.perf_counter(), time.process_time()
-    report = carve.run(root, out, cfg, lambda _f, _m: None)
+    report = carve.run(root, out, cfg, _noop)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if with_mesh:
+        mesh.run(out, out, MeshConfig(), _noop)  # reads out/carve/volume.npz
     result = {
         "wall_s": round(wall, 3),
         "cpu_s": round(cpu, 3),
@@ -136,7 +224,7 @@ def carve_case(root: Path, cfg: CarveConfig) -> dict[str, Any]:
         "occupancy_fraction": report["occupancy_fraction"],
         "time_s": report["time_s"],
         "device": report["device"],
-        **measure(root, out),
+        **measure(root, out, per_frame=with_mesh),
     }
     shutil.rmtree(out, ignore_errors=True)
     return result
@@ -168,6 +256,67 @@ def ring_cases(datasets: Path, name: str) -> list[dict[str, Any]]:
             for hull in ("on", "off"):
                 cfg = CarveConfig.model_validate({"box_min": lo, "box_max": hi, "views": 12, "silhouette": hull})
                 results.append(report_case(f"{name} 200x176x138, 12 views, silhouette {hull}", carve_case(root, cfg)))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return results
+
+
+def stage_timed(root: Path, name: str, options: JobOptions) -> tuple[dict[str, Any], float, float]:
+    """Run stage ``name`` on ``root`` by :func:`run_stage` (forced); its report, wall and CPU s."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    report = run_stage(root, name, options, force=True).report
+    return report, round(time.perf_counter() - t0, 3), round(time.process_time() - c0, 3)
+
+
+def own_camera_case(datasets: Path, name: str) -> list[dict[str, Any]]:
+    """The ring video ``name`` end to end with our own cameras (module docstring), then the same
+    decoded frames with the true cameras."""
+    video, truth = VIDEOS[name]
+    if not (datasets / video).is_file():
+        return [{"case": f"{name} video", "skipped": f"{datasets / video} not found"}]
+    results = []
+    root = Path(tempfile.mkdtemp(prefix="apadana-bench-carve-own-"))
+    try:
+        import_source(datasets / video, Workspace(root).input_dir)
+        options = JobOptions.model_validate({"crosscheck": {"enabled": False}})
+        case: dict[str, Any] = {"stage_wall_s": {}, "stage_cpu_s": {}}
+        for stage in STAGE_NAMES[: STAGE_NAMES.index("mesh") + 1]:
+            try:
+                report, wall, cpu = stage_timed(root, stage, options)
+            except StageError as exc:
+                case["error"] = f"{stage}: {exc}"
+                break
+            case["stage_wall_s"][stage], case["stage_cpu_s"][stage] = wall, cpu
+            if stage == "calibrate":
+                case |= {
+                    "registered": report["registered"],
+                    "reprojection_mean_px": report["reprojection"]["mean_px"],
+                }
+            elif stage == "carve":
+                case |= {k: report[k] for k in ("grid", "box_source", "sweeps", "converged", "occupancy_fraction")}
+                case |= {"views": len(report["views"]), "ground": report["ground"] is not None}
+                case["silhouette"] = {k: report["silhouette"].get(k) for k in ("mode", "dark_background", "used")}
+            elif stage == "mesh":
+                case["faces"] = report["faces"]
+        case["frames"] = len(carve.read_frames(root)["frames"])
+        if "error" not in case:
+            case["registered_in_model"] = len(read_model(root / "calibration").images)
+            case |= measure(root, root, per_frame=True)
+        case["calibrate_wall_s"] = case["stage_wall_s"].get("calibrate")
+        case["calibrate_cpu_s"] = case["stage_cpu_s"].get("calibrate")
+        case["carve_wall_s"] = case["stage_wall_s"].get("carve")
+        case["carve_cpu_s"] = case["stage_cpu_s"].get("carve")
+        results.append(report_case(f"{name} video, our cameras, whole pipeline", case))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    if not (datasets / truth).is_file():
+        return results
+    root = Path(tempfile.mkdtemp(prefix="apadana-bench-carve-own-"))
+    try:
+        gt_workspace(root, datasets / video, datasets / truth)
+        lo, hi = grown_box(RINGS[name][2], 0.1)
+        cfg = CarveConfig.model_validate({"box_min": lo, "box_max": hi})
+        results.append(report_case(f"{name} video, true cameras, box + 10 %", carve_case(root, cfg, with_mesh=True)))
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return results
@@ -216,7 +365,7 @@ def stele_cases(datasets: Path) -> list[dict[str, Any]]:
     try:
         gt_workspace(root, folder / "video.mp4", folder / "gt")
         run_stage(root, "track")
-        exposure.run(root, root, ExposureConfig(), lambda _f, _m: None)  # writes root/exposure/
+        exposure.run(root, root, ExposureConfig(), _noop)  # writes root/exposure/
         histograms_only = {"colour_threshold": 255.0}
         partners = {"partner_fraction": 0.6, "min_consistent_fraction": 0.6}
         for gains, opts in ((True, {}), (True, histograms_only), (True, partners), (False, {})):
@@ -226,7 +375,7 @@ def stele_cases(datasets: Path) -> list[dict[str, Any]]:
             out = root / ".staging" / "carve-bench"
             shutil.rmtree(out, ignore_errors=True)
             t0, c0 = time.perf_counter(), time.process_time()
-            report = carve.run(root, out, cfg, lambda _f, _m: None)
+            report = carve.run(root, out, cfg, _noop)
             case = {
                 "wall_s": round(time.perf_counter() - t0, 3),
                 "cpu_s": round(time.process_time() - c0, 3),
@@ -256,7 +405,7 @@ def stele_cases(datasets: Path) -> list[dict[str, Any]]:
 def report_case(label: str, figures: dict[str, Any]) -> dict[str, Any]:
     """``{"case": label, **figures}``, printed as one line."""
     case = {"case": label, **figures}
-    print(json.dumps({k: v for k, v in case.items() if k not in ("carved_per_sweep",)}), flush=True)
+    print(json.dumps({k: v for k, v in case.items() if k not in ("carved_per_sweep", "iou_per_frame")}), flush=True)
     return case
 
 
@@ -265,7 +414,9 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/carve.json"))
     default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
     parser.add_argument("--datasets", type=Path, default=default)
-    parser.add_argument("--only", choices=("templeRing", "dinoRing", "stele"), action="append")
+    own = ("templeRing-video", "dinoRing-video")
+    parser.add_argument("--only", choices=("templeRing", "dinoRing", "stele", *own), action="append")
+    parser.add_argument("--own-cameras", action="store_true", help="only the video cases with our own cameras")
     args = parser.parse_args()
     results: list[dict[str, Any]] = []
     machine = {
@@ -274,8 +425,14 @@ def main() -> int:
         "note": "2 cores shared with other jobs: wall times are pessimistic; cpu_s is the process's CPU time (llvmpipe's threads included)",
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    for name in args.only or ("templeRing", "dinoRing", "stele"):
-        results += stele_cases(args.datasets) if name == "stele" else ring_cases(args.datasets, name)
+    names = args.only or (list(own) if args.own_cameras else ["templeRing", "dinoRing", "stele", *own])
+    for name in names:
+        if name == "stele":
+            results += stele_cases(args.datasets)
+        elif name in own:
+            results += own_camera_case(args.datasets, name.removesuffix("-video"))
+        else:
+            results += ring_cases(args.datasets, name)
         args.out.write_text(json.dumps({"machine": machine, "results": results}, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
