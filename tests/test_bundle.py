@@ -8,7 +8,8 @@
 * 5 % gross outliers (20 px) pull plain least squares, not the robust loss;
 * |k1|, |k2| ≤ k_bounds holds where the data wants more; a scipy cross-check of optimality;
 * ``sfm/adjust.py`` over a video-like (banded) visibility: only the named frames move, the held
-  ones and the points outside stay, and the shared focal length is recovered.
+  ones and the points outside stay, and the shared focal length is recovered;
+* the chunked Schur-complement accumulation against the dense product (banded and scattered rows).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from worker.pipeline.sfm.bundle import (
     BundleOptions,
     BundleProblem,
     BundleResult,
+    _SchurChunks,
     bundle_adjust,
     camera_centres,
     project,
@@ -293,3 +295,33 @@ def test_project_broadcasts_a_single_pose_cleanly() -> None:
         warnings.simplefilter("error", DeprecationWarning)
         one = project(TRUE_PARAMS, rvec, tvec, X)
     np.testing.assert_array_equal(one, project(TRUE_PARAMS, np.tile(rvec, (10, 1)), np.tile(tvec, (10, 1)), X))
+
+
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_schur_chunks_match_the_dense_product(shuffle: bool) -> None:
+    """``_SchurChunks.accumulate`` equals ``Σ_p Y_p Y_pᵀ`` formed densely, for video-like tracks
+    (short ones and a few spanning most cameras: banded chunks, updated as slices) and for the
+    same observations with the cameras shuffled (scattered rows, updated by index)."""
+    rng = np.random.default_rng(5)
+    n_cams, cam_list, pt_list = 40, [], []
+    for p in range(400):
+        length = int(rng.integers(30, 40)) if p % 50 == 0 else int(rng.integers(1, 6))
+        start = int(rng.integers(0, n_cams - length + 1))
+        cam_list += list(range(start, start + length))
+        pt_list += [p] * length
+    cam = np.asarray(cam_list, dtype=np.intp)
+    if shuffle:
+        cam = rng.permutation(n_cams)[cam].astype(np.intp)
+    pt = np.asarray(pt_list, dtype=np.intp)
+    ncol = np.full(n_cams, 6)
+    ncol[0], ncol[7] = 0, 5  # a held camera and the scale-holding one
+    row0 = np.concatenate([[0], np.cumsum(ncol)[:-1]]).astype(np.intp)
+    schur = _SchurChunks(cam, pt, ncol, row0)
+    if not shuffle:
+        assert any(isinstance(rows, slice) for rows, *_ in schur.chunks)
+    Y = rng.normal(size=(len(cam), 6, 3))
+    dense = np.zeros((int(ncol.sum()), 3 * (int(pt.max()) + 1)))
+    for m in range(len(cam)):
+        c = cam[m]
+        dense[row0[c] : row0[c] + ncol[c], 3 * pt[m] : 3 * pt[m] + 3] += Y[m, : ncol[c]]
+    np.testing.assert_allclose(schur.accumulate(Y), dense @ dense.T, rtol=1e-12, atol=1e-9)

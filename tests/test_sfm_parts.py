@@ -12,7 +12,8 @@ the estimated centres onto the true ones (Umeyama).
 * merge of two fragments related by a known similarity, with corrupted shared points;
 * key-frame choice (GRIC, continuity, chain breaks) and the split into fragments;
 * one fragment grown incrementally from the tracks alone;
-* camera helpers (the inverse of the radial distortion).
+* camera helpers (the inverse of the radial distortion);
+* the key-frame matcher (BLAS nearest neighbours against cv2.BFMatcher) and the SIFT cache.
 """
 
 from __future__ import annotations
@@ -131,7 +132,8 @@ def test_relative_pose_with_noise() -> None:
     strict=True,
     reason="twoview.relative_pose keeps MAGSAC++'s model: with 25 % outliers and 0.5 px noise it is "
     "0.17–0.47° off over six seeds (≤ 0.05° without outliers); cv2.USAC_ACCURATE (local "
-    "optimisation and a final fit on the inliers) gives 0.02–0.07° on the same data",
+    "optimisation and a final fit on the inliers) gives 0.02–0.07° on the same data, but 0.02° "
+    "in translation without noise (bar 0.01°) and a pose from pure noise (20 of 468 random matches)",
 )
 def test_relative_pose_with_noise_and_outliers() -> None:
     errors = []
@@ -260,7 +262,9 @@ def test_triangulate_tracks_checks() -> None:
     strict=True,
     reason="triangulate_tracks solves one DLT over all views: a single gross observation (14 px) "
     "drags every reprojection over the threshold, the track gets no point, and the bad "
-    "observation is not marked, so every later call fails the same way",
+    "observation is not marked, so every later call fails the same way (a retry from the best of "
+    "three two-view points fixes this case but cost the stele calibration 0.052 → 0.083° median "
+    "rotation: it revives sliding KLT tracks)",
 )
 def test_triangulate_tracks_survives_one_gross_observation() -> None:
     scene = arc_scene(n_frames=4, step_deg=8.0, n_points=60, seed=3)
@@ -507,3 +511,63 @@ def test_normalise_inverts_the_radial_projection() -> None:
     uv = project(params, np.zeros((200, 3)), np.zeros((200, 3)), X)
     np.testing.assert_allclose(normalise(params, uv), X[:, :2], atol=1e-9)
     np.testing.assert_allclose(normalise(np.r_[params[:3], 0.0, 0.0], uv), (uv - params[1:3]) / 700.0)
+
+
+def test_matcher_equals_opencv_brute_force() -> None:
+    """``sfm/matching.py``'s BLAS nearest neighbours give the ratio test and the mutual matches of
+    ``track.ratio_matches`` (cv2.BFMatcher) exactly, on SIFT-like descriptors (integers 0–255,
+    true matches with noise, distractors, a duplicate making a tie), in row blocks too."""
+    import worker.pipeline.sfm.matching as matching
+    from worker.pipeline.track import mutual, ratio_matches
+
+    rng = np.random.default_rng(11)
+    base = rng.integers(0, 120, size=(700, 128)).astype(np.float32)
+    a = np.clip(np.rint(base[:500] + rng.normal(0, 12, size=(500, 128))), 0, 255).astype(np.float32)
+    b = np.clip(np.rint(base[200:] + rng.normal(0, 12, size=(500, 128))), 0, 255).astype(np.float32)
+    b[7] = b[3]  # an exact tie: no ratio-test match for whatever has b[3] nearest
+    for ratio in (0.6, 0.8, 0.9):
+        expected = ratio_matches(a, b, ratio)
+        assert np.array_equal(matching.ratio_test(a, b, ratio), expected)
+        assert (expected >= 0).sum() > 100
+        pairs, n_fwd = matching.mutual_matches(a, b, ratio)
+        assert np.array_equal(pairs, mutual(expected, ratio_matches(b, a, ratio)))
+        assert n_fwd == int((expected >= 0).sum())
+    block = matching._ROW_BLOCK
+    try:
+        matching._ROW_BLOCK = 64
+        assert np.array_equal(matching.ratio_test(a, b, 0.8), ratio_matches(a, b, 0.8))
+    finally:
+        matching._ROW_BLOCK = block
+    assert np.all(matching.ratio_test(a, b[:1], 0.8) == -1)
+
+
+def test_sift_cache_detects_once_per_frame_and_budget() -> None:
+    """A :class:`SiftCache` runs SIFT once per (frame, keypoint budget), returns what SIFT itself
+    returns on the equalised image, and reads each frame once."""
+    import cv2
+
+    from worker.pipeline.sfm.matching import CLAHE_CLIP, CONTRAST_THRESHOLD, SiftCache
+
+    rng = np.random.default_rng(2)
+    images = {
+        f: np.asarray(cv2.GaussianBlur(rng.integers(0, 255, (120, 160)).astype(np.uint8), (0, 0), 1.5), np.uint8)
+        for f in range(2)
+    }
+    reads: list[int] = []
+
+    def image(f: int) -> NDArray[np.uint8]:
+        reads.append(f)
+        return images[f]
+
+    cache = SiftCache(image)
+    first = cache.features(0, 200)
+    assert cache.features(0, 200) is first and cache.computed == 1
+    cache.features(0, 100)
+    cache.features(1, 200)
+    assert cache.computed == 3 and reads == [0, 1]
+    clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8))
+    sift = cv2.SIFT.create(nfeatures=200, contrastThreshold=CONTRAST_THRESHOLD)
+    kps, desc = sift.detectAndCompute(clahe.apply(images[0]), None)
+    assert len(first.xy) == len(kps) > 50
+    np.testing.assert_array_equal(first.xy, np.array([k.pt for k in kps], np.float32))
+    np.testing.assert_array_equal(first.desc, desc)

@@ -179,6 +179,7 @@ def bench_case(datasets: Path, case: Case, keep: Path | None, options: JobOption
             "distortion": report.get("distortion"),
             "matching": report.get("matching"),
             "timings_s": report.get("timings_s"),
+            "timings_cpu_s": report.get("timings_cpu_s"),
             "failures": report.get("failures", [])[:10],
         }
         result |= evaluate(root, datasets / case.truth)
@@ -242,7 +243,8 @@ def main() -> int:
             results.append({"case": case.name, "skipped": f"{args.datasets / case.source} not found"})
             continue
         results.append(bench_case(args.datasets, case, args.keep, options))
-        print(json.dumps({k: v for k, v in results[-1].items() if k not in ("timings_s", "failures")}), flush=True)
+        skip = ("timings_s", "timings_cpu_s", "failures")
+        print(json.dumps({k: v for k, v in results[-1].items() if k not in skip}), flush=True)
     print_table(results)
     write_results(args.out, results, note="2-core machine shared with other jobs: times are pessimistic")
     return 0

@@ -46,7 +46,7 @@ from worker.pipeline.sfm.fragments import Fragment, calibrate_fragments, split_f
 from worker.pipeline.sfm.incremental import GrowOptions
 from worker.pipeline.sfm.keyframes import Keyframe, KeyframeOptions, select_keyframes
 from worker.pipeline.sfm.loop import ImageFn, LoopOptions, close_loop, frame_reader
-from worker.pipeline.sfm.matching import sift_tracks
+from worker.pipeline.sfm.matching import SiftCache, sift_tracks
 from worker.pipeline.sfm.merge import merge_fragments
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.register import Registration, register_frames
@@ -73,18 +73,20 @@ HISTOGRAM_EDGES_PX = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.
 
 
 class Timer:
-    """Wall time of each named step."""
+    """Wall time and CPU time (this process, all its threads) of each named step."""
 
     def __init__(self) -> None:
         self.times: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
 
     @contextmanager
     def step(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.times[name] = round(self.times.get(name, 0.0) + time.perf_counter() - t0, 3)
+            self.cpu[name] = round(self.cpu.get(name, 0.0) + time.process_time() - c0, 3)
 
 
 def error_stats(errors: NDArray[np.float64]) -> dict[str, Any]:
@@ -120,9 +122,14 @@ def known_cameras(root: Path) -> Path | None:
     return par[0] if par else folder
 
 
-def import_known(source: Path, index: dict[str, Any], out: Path) -> dict[str, Any]:
-    """Import known cameras and write them; the report of the imported mode."""
+def import_known(
+    source: Path, index: dict[str, Any], out: Path, tracks: Path | None = None, cfg: CalibrateConfig | None = None
+) -> dict[str, Any]:
+    """Import known cameras and write them, with the ``tracks`` (``tracks/tracks.npz``, when there)
+    triangulated by them as the model's points (:mod:`worker.pipeline.sfm.known_points`: the later
+    stages' box, ground and point cloud); the report of the imported mode."""
     from worker.pipeline.camera_import import match_cameras
+    from worker.pipeline.sfm.known_points import triangulate_known
 
     t0 = time.perf_counter()
     try:
@@ -131,7 +138,15 @@ def import_known(source: Path, index: dict[str, Any], out: Path) -> dict[str, An
         )
     except ValueError as exc:
         raise StageError(f"cannot import the known cameras: {exc}") from exc
-    write_text(imported.model, out / "calibration")
+    model, points = imported.model, None
+    if tracks is not None and tracks.is_file():
+        c = cfg or CalibrateConfig()
+        names = [f["name"] for f in index["frames"]]
+        table = load_track_table(tracks, len(names))
+        model, points = triangulate_known(
+            table, model, names, c.min_triangulation_angle_deg, c.final_max_reprojection_error_px
+        )
+    write_text(model, out / "calibration")
     cams = list(imported.model.cameras.values())
     return {
         "mode": "imported",
@@ -140,6 +155,7 @@ def import_known(source: Path, index: dict[str, Any], out: Path) -> dict[str, An
         "registered": len(imported.model.images),
         "focal_px": float(cams[0].params[0]) if cams else None,
         "import": imported.report(),
+        "points_from_tracks": points,
         "timings_s": {"import": round(time.perf_counter() - t0, 3)},
     }
 
@@ -151,13 +167,16 @@ def extra_matches(
     is_video: bool,
     cfg: CalibrateConfig,
     loop: bool = True,
+    cache: SiftCache | None = None,
 ) -> tuple[TrackTable, dict[str, Any]]:
     """Key-frame SIFT tracks and (with ``loop``) loop-closure observations for a video, all-pairs
-    SIFT tracks for an image set."""
-    image = frame_reader(paths)
+    SIFT tracks for an image set. ``cache``: the SIFT features of the frames at ``paths``, shared
+    with later matching (default: a fresh one)."""
+    features = cache if cache is not None else SiftCache(frame_reader(paths))
+    image = features.image
     if not is_video and cfg.rematch_image_sets:
         pairs = [(a, b) for i, a in enumerate(keyframes) for b in keyframes[i + 1 :]]
-        new = sift_tracks(image, keyframes, pairs)
+        new = sift_tracks(features, keyframes, pairs)
         before = table.n_obs
         table = table.extended(new.frame, new.xy, new.track)
         linked = sorted((a, b) for (a, b) in new.pairs)
@@ -170,7 +189,7 @@ def extra_matches(
     if is_video and cfg.keyframe_sift_window > 0:
         w = cfg.keyframe_sift_window
         pairs = [(a, b) for i, a in enumerate(keyframes) for b in keyframes[i + 1 : i + 1 + w]]
-        new = sift_tracks(image, keyframes, pairs, max_features=cfg.keyframe_sift_features)
+        new = sift_tracks(features, keyframes, pairs, max_features=cfg.keyframe_sift_features)
         before = table.n_obs
         table = table.extended(new.frame, new.xy, new.track)
         info = {
@@ -179,13 +198,16 @@ def extra_matches(
             "observations_added": table.n_obs - before,
         }
     if is_video and cfg.loop_closure and loop:
-        table, info["loop_closure"] = loop_matches(table, image, keyframes)
+        table, info["loop_closure"] = loop_matches(table, image, keyframes, features)
     return table, info
 
 
-def loop_matches(table: TrackTable, image: ImageFn, keyframes: list[int]) -> tuple[TrackTable, dict[str, Any]]:
-    """The table with the loop-closure observations (``sfm/loop.py``) and their report."""
-    loop = close_loop(table, image, keyframes, LoopOptions())
+def loop_matches(
+    table: TrackTable, image: ImageFn, keyframes: list[int], cache: SiftCache | None = None
+) -> tuple[TrackTable, dict[str, Any]]:
+    """The table with the loop-closure observations (``sfm/loop.py``) and their report;
+    ``cache``: SIFT features to reuse (of the frames ``image`` reads)."""
+    loop = close_loop(table, image, keyframes, LoopOptions(), cache)
     return loop.table, {
         "closed": bool(loop.links),
         "links": [{"first": a, "last": b, "matches": abs(k)} for a, b, k in loop.links],
@@ -295,6 +317,7 @@ def global_adjust(
     cfg: CalibrateConfig,
     rounds: int = 2,
     fixed: Sequence[int] = (),
+    first_ftol: float = 1e-6,
 ) -> float:
     """Rounds of bundle adjustment over every registered frame with outlier rejection and
     triangulation of the tracks still without points in between; returns the final RMSE (px).
@@ -302,7 +325,9 @@ def global_adjust(
     The first round's Huber scale is the outlier threshold itself (nearly least squares): merged
     fragments can start several pixels off, and with a 1 px scale most residuals would sit in the
     loss's linear part, where the iterations crawl and the rejection that follows would cut good
-    observations out of a still-bent reconstruction. ``fixed``: frames held besides ``gauge``."""
+    observations out of a still-bent reconstruction. ``fixed``: frames held besides ``gauge``.
+    The first round stops at a relative cost decrease below ``first_ftol``, the others below
+    ``cfg.global_ftol``."""
     rmse = 0.0
     thresholds = [cfg.max_reprojection_error_px] + [cfg.final_max_reprojection_error_px] * rounds
     for k, threshold in enumerate(thresholds):
@@ -314,7 +339,7 @@ def global_adjust(
             fixed_frames=[gauge, *fixed],
             loss_scale_px=threshold if k == 0 else 1.0,
             max_nfev=100 if k == 0 else 40,
-            ftol=1e-6 if k == 0 else 1e-8,
+            ftol=first_ftol if k == 0 else cfg.global_ftol,
         )
         rmse = summary.rmse_after
         if k < len(thresholds) - 1:
@@ -334,14 +359,14 @@ def run(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -> dict
 def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -> dict[str, Any]:
     """The body of :func:`run`."""
     timer = Timer()
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     frames = load_frames(root)
     index = json.loads((root / "frames" / "index.json").read_text())
     width, height = int(index["width"]), int(index["height"])
     source = known_cameras(root)
     if source is not None:
         progress(0.1, "importing known cameras")
-        return import_known(source, index, out)
+        return import_known(source, index, out, root / "tracks" / "tracks.npz", cfg)
     tracks_path = root / "tracks" / "tracks.npz"
     if not tracks_path.is_file():
         raise StageError(f"no tracks to calibrate from: {tracks_path} is missing (run the track stage first)")
@@ -368,11 +393,12 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
     with timer.step("matching"):
         progress(0.06, "matching the ends of the sequence" if is_video else "matching all image pairs")
         n_tracked = table.n_tracks
-        table, matching = extra_matches(table, frames.paths, kf, is_video, cfg, loop=False)
+        sift = SiftCache(frame_reader(frames.paths))  # the frames read and equalised once
+        table, matching = extra_matches(table, frames.paths, kf, is_video, cfg, loop=False, cache=sift)
         loop_obs = np.zeros(table.n_obs, bool)
         if is_video and cfg.loop_closure:
             before = table
-            table, matching["loop_closure"] = loop_matches(table, frame_reader(frames.paths), kf)
+            table, matching["loop_closure"] = loop_matches(table, sift.image, kf, sift)
             loop_obs = new_observations(before, table)
 
     gopts = GrowOptions(
@@ -443,7 +469,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         global_adjust(table, merged, refine, gauge, cfg, rounds=1)
     with timer.step("distortion"):
         progress(0.75, "radial distortion")
-        choice = choose_distortion(table, merged, cfg.distortion, width, height, refine, gauge)
+        choice = choose_distortion(table, merged, cfg.distortion, width, height, refine, gauge, ftol=cfg.global_ftol)
         merged = choice.recon
         refine = choice.refine
     key_rmse = float(np.sqrt(np.mean(frame_errors(table, merged) ** 2)))
@@ -463,10 +489,11 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
             triangulate_tracks(
                 table, merged, None, cfg.min_triangulation_angle_deg, cfg.final_max_reprojection_error_px
             )
+            # the frames start from their resection, close to the optimum: every round stops at global_ftol
             if matched_only:  # key-frames and intrinsics stay as the matched tracks put them
-                global_adjust(table, merged, frozenset(), gauge, cfg, rounds=1, fixed=kf)
+                global_adjust(table, merged, frozenset(), gauge, cfg, rounds=1, fixed=kf, first_ftol=cfg.global_ftol)
             else:
-                global_adjust(table, merged, refine, gauge, cfg, rounds=1)
+                global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.global_ftol)
             # frames that failed may now succeed against the denser points
             retry = [r.frame for r in registrations if not r.ok]
             if retry:
@@ -528,6 +555,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         "keyframe_rmse_px": key_rmse,
         "failures": failures,
         "timings_s": timer.times | {"total": round(time.perf_counter() - t_start, 3)},
+        "timings_cpu_s": timer.cpu | {"total": round(time.process_time() - c_start, 3)},
     }
 
 

@@ -50,6 +50,13 @@ class CalibrateConfig(StageConfig):
     final_max_reprojection_error_px: float = Field(2.0, gt=0)
     """Outlier threshold of the last rounds of the global adjustment (px)."""
 
+    global_ftol: float = Field(1e-5, gt=0, lt=1)
+    """The global adjustments after their first (3 px Huber) round, the distortion trials and
+    every round of the adjustment over all frames stop when a step lowers the robust cost by less
+    than this fraction of it (or after their step limit); the first round after the merge stops at
+    1e-6. Near the optimum the Huber IRLS steps gain ~1e-5 of the cost each for dozens of steps
+    (templeRing: the last 28 of 40 steps gained 1e-4 of the cost in all); 1e-8 ran them all."""
+
     min_triangulation_angle_deg: float = Field(1.0, ge=0, lt=90)
     """Smallest triangulation angle of a new 3D point (degrees)."""
 

@@ -58,6 +58,9 @@ _XTOL = 1e-10
 _LAMBDA0, _LAMBDA_MIN, _LAMBDA_MAX = 1e-3, 1e-12, 1e16
 _ZERO_RMSE_PX = 1e-10
 _CHUNK_OBS = 1024
+_BAND_SLACK = 1.5
+"""A Schur chunk whose camera rows span at most this many times their count is updated as one
+contiguous block (zero rows included) instead of by scattered indexing."""
 _TRACE = False
 
 
@@ -256,12 +259,28 @@ def _robust(loss: str, e: NDArray[np.float64], sigma2: float) -> _Robust:
     return _Robust(0.5 * sigma2 * float(np.sum(rho)), weight)
 
 
+def _chunk_ids(counts: NDArray[np.int_], octave: NDArray[np.int64], median_cam: NDArray[np.intp]) -> NDArray[np.intp]:
+    """(P,) chunk index of each point, the points sorted by (octave, median camera): a new chunk
+    starts when the chunk would exceed :data:`_CHUNK_OBS` observations, at a new octave of track
+    length, or when the median camera has moved more than ``2^(octave + 1)`` cameras from the
+    chunk's first point (which keeps the chunk's camera rows near its points' own)."""
+    out = np.empty(len(counts), np.intp)
+    chunk, n_obs, oct0, cam0 = -1, _CHUNK_OBS, -1, 0
+    for p, (n, b, c) in enumerate(zip(counts.tolist(), octave.tolist(), median_cam.tolist(), strict=True)):
+        if n_obs + n > _CHUNK_OBS or b != oct0 or c - cam0 > 2 << b:
+            chunk, n_obs, oct0, cam0 = chunk + 1, 0, b, c
+        n_obs += n
+        out[p] = chunk
+    return out
+
+
 class _SchurChunks:
     """Accumulates ``Σ_p Y_p Y_pᵀ`` over points, the camera × camera part of ``W V⁻¹ Wᵀ`` with
     ``Y = W L⁻ᵀ`` (``V = L Lᵀ``), as dense BLAS rank updates on chunks of points that share cameras.
 
-    Points are sorted by their median camera and cut into chunks of about :data:`_CHUNK_OBS`
-    observations; a chunk's update touches only the camera rows its points see, so a banded camera
+    Points are sorted by track length (octaves) and median camera and cut into chunks of about
+    :data:`_CHUNK_OBS` observations over nearby cameras (:func:`_chunk_ids`); a chunk's update
+    touches only the camera rows its points see (one contiguous slice where they form a band), so a banded camera
     graph (video tracks) costs about ``band² × 3 P`` flops and a dense one ``(6 C)² × 3 P`` — both at
     BLAS speed, unlike a general sparse product."""
 
@@ -271,19 +290,21 @@ class _SchurChunks:
         live = i < ncol[cam[m]]
         m, i, j = m[live], i[live], j[live]
         obs = np.flatnonzero(ncol[cam] > 0)
-        self.chunks: list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], int]] = []
+        self.chunks: list[tuple[slice | NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], int]] = []
         if len(obs) == 0:
             return
         obs = obs[np.lexsort((cam[obs], pt[obs]))]
         first = np.flatnonzero(np.r_[True, pt[obs][1:] != pt[obs][:-1]])
         counts = np.diff(np.r_[first, len(obs)])
         points = pt[obs[first]]
-        order = np.argsort(cam[obs[first + counts // 2]], kind="stable")  # by median camera
+        # by track length (octaves), then by median camera: a chunk's update is dense over the
+        # union of its points' cameras, so one long track among short ones would widen it all
+        octave = np.floor(np.log2(counts)).astype(np.int64)
+        median_cam = cam[obs[first + counts // 2]]
+        order = np.lexsort((median_cam, octave))
         rank = np.full(int(pt.max()) + 1, -1)
         rank[points[order]] = np.arange(len(points))
-        sorted_counts = counts[order]
-        _, chunk_of_rank = np.unique((np.cumsum(sorted_counts) - sorted_counts) // _CHUNK_OBS, return_inverse=True)
-        chunk_of_rank = chunk_of_rank.reshape(-1)
+        chunk_of_rank = _chunk_ids(counts[order], octave[order], median_cam[order])
         start_rank = np.searchsorted(chunk_of_rank, chunk_of_rank)  # first rank of each rank's chunk
         r = rank[pt[m]]
         entry_chunk = chunk_of_rank[r]
@@ -296,15 +317,24 @@ class _SchurChunks:
             rows, local = np.unique(rows_all[e], return_inverse=True)
             width = int(cols_all[e].max()) + 1
             sel = (m[e] * 6 + i[e]) * 3 + j[e]
-            self.chunks.append((rows, sel, local.reshape(-1) * width + cols_all[e], width))
+            lo, hi = int(rows[0]), int(rows[-1]) + 1
+            if hi - lo <= _BAND_SLACK * len(rows):  # a band: one slice update, no scattered writes
+                self.chunks.append((slice(lo, hi), sel, (rows_all[e] - lo) * width + cols_all[e], width))
+            else:
+                self.chunks.append((rows, sel, local.reshape(-1) * width + cols_all[e], width))
 
     def accumulate(self, Y: NDArray[np.float64]) -> NDArray[np.float64]:
         """(n, n) ``Σ_p Y_p Y_pᵀ`` of per-observation (M, 6, 3) blocks ``Y``, both triangles."""
         out = np.zeros((self.n, self.n))
         flat = Y.reshape(-1)
         for rows, sel, pos, width in self.chunks:
-            dense = np.bincount(pos, weights=flat[sel], minlength=len(rows) * width).reshape(len(rows), width)
-            out[np.ix_(rows, rows)] += scipy.linalg.blas.dsyrk(1.0, dense)  # upper triangle
+            n_rows = rows.stop - rows.start if isinstance(rows, slice) else len(rows)
+            dense = np.bincount(pos, weights=flat[sel], minlength=n_rows * width).reshape(n_rows, width)
+            update = scipy.linalg.blas.dsyrk(1.0, dense)  # upper triangle
+            if isinstance(rows, slice):
+                out[rows, rows] += update
+            else:
+                out[np.ix_(rows, rows)] += update
         diag = np.diag(out).copy()
         out += out.T
         out[np.diag_indices(self.n)] = diag
@@ -479,8 +509,8 @@ class BundleLayout:
             return _Linearisation(e, behind, np.empty((0, 2, 0)), np.empty((0, 2, 6)), np.empty((0, 2, 3)))
         # ∂e/∂r = ∂e/∂x_c · (−[x_c]_x J_l(r)): row a ↦ (x_c × a)ᵀ J_l
         Jc = np.empty((self.n_obs, 2, 6))
-        Jc[:, :, :3] = np.einsum("mai,mij->maj", np.cross(xc[:, None, :], rad.d_xc), left_jacobians(rvecs)[self.cam])
-        Jp = np.einsum("mai,mij->maj", rad.d_xc, Rm)  # ∂e/∂X = ∂e/∂x_c R, and ∂e/∂C = −∂e/∂X
+        Jc[:, :, :3] = np.cross(xc[:, None, :], rad.d_xc) @ left_jacobians(rvecs)[self.cam]
+        Jp = rad.d_xc @ Rm  # ∂e/∂X = ∂e/∂x_c R, and ∂e/∂C = −∂e/∂X
         Jc[:, :, 3:] = -Jp
         if self.scale_cam >= 0:
             s = self.cam == self.scale_cam
@@ -534,12 +564,16 @@ class _NormalEquations:
         g_c = lay.per_camera(np.einsum("mai,ma->mi", lin.Jc, re))
         self.g_a = np.concatenate([np.einsum("mak,ma->k", lin.Jk, re), g_c.reshape(-1)[lay.valid_pad]])
         self.g_p = lay.per_point(np.einsum("mai,ma->mi", lin.Jp, re))
-        self.U_cc = lay.per_camera(np.einsum("mai,maj->mij", Jc, Jc))  # (C, 6, 6)
-        self.U_kc = lay.per_camera(np.einsum("mai,maj->mij", Jk, Jc))  # (C, k, 6)
-        self.U_kk = np.einsum("mai,maj->ij", Jk, Jk)
-        self.V = lay.per_point(np.einsum("mai,maj->mij", Jp, Jp))  # (P, 3, 3)
-        self.Wc = np.einsum("mai,maj->mij", Jc, Jp)  # (M, 6, 3)
-        self.Wk = lay.per_point(np.einsum("mai,maj->mij", Jk, Jp))  # (P, k, 3)
+        k = lay.k
+        J = np.concatenate([Jk, Jc, Jp], axis=2)  # (M, 2, k + 9)
+        G = _gram(J, J)  # (M, k + 9, k + 9): every block of JᵀJ in one batched product
+        c, p = slice(k, k + 6), slice(k + 6, k + 9)
+        self.U_cc = lay.per_camera(G[:, c, c])  # (C, 6, 6)
+        self.U_kc = lay.per_camera(G[:, :k, c])  # (C, k, 6)
+        self.U_kk = G[:, :k, :k].sum(axis=0)
+        self.V = lay.per_point(G[:, p, p])  # (P, 3, 3)
+        self.Wc = np.ascontiguousarray(G[:, c, p])  # (M, 6, 3)
+        self.Wk = lay.per_point(G[:, :k, p])  # (P, k, 3)
         d_a = np.concatenate([np.diag(self.U_kk), np.einsum("cii->ci", self.U_cc).reshape(-1)[lay.valid_pad]])
         self.D_a = np.maximum(d_a, 1e-12 * max(float(d_a.max(initial=0.0)), 1e-300))
         d_p = np.einsum("pii->pi", self.V)
@@ -564,9 +598,9 @@ class _NormalEquations:
             Linv = np.linalg.inv(np.linalg.cholesky(Vd))  # V = L Lᵀ, V⁻¹ = L⁻ᵀ L⁻¹
         except np.linalg.LinAlgError:
             return None
-        Vinv = np.einsum("pji,pjk->pik", Linv, Linv)
+        Vinv = _gram(Linv, Linv)
         S = np.empty((n, n))
-        S[k:, k:] = -lay.schur.accumulate(np.einsum("mij,mkj->mik", self.Wc, Linv[lay.pt]))
+        S[k:, k:] = -lay.schur.accumulate(self.Wc @ Linv[lay.pt].transpose(0, 2, 1))
         S.flat[lay._u_flat] += self.U_cc.reshape(-1)[lay._u_sel]
         Tk = np.einsum("pij,pjk->pik", self.Wk, Vinv)  # (P, k, 3)
         if k:
@@ -608,6 +642,12 @@ class _NormalEquations:
         )
         g = float(self.g_a @ step[:n] + self.g_p.reshape(-1) @ step[n:])
         return -g - 0.5 * float(np.sum(Jd * Jd))
+
+
+def _gram(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, i, j) stacked products ``aᵀ b`` of (N, r, i) and (N, r, j) blocks (``einsum("nri,nrj->nij")``
+    as a batched matmul, several times faster for these small blocks)."""
+    return np.matmul(a.transpose(0, 2, 1), b)
 
 
 def _rmse(e: NDArray[np.float64]) -> float:

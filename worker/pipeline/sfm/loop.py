@@ -8,6 +8,9 @@ New matches between the first and the last key-frames tie them together:
    forward–backward check (Kalal et al., ICPR 2010);
 3. the pairs verified by a fundamental matrix in RANSAC.
 
+The descriptors at the tracked points are computed once per end key-frame, and the end key-frames'
+SIFT features come from the caller's :class:`~worker.pipeline.sfm.matching.SiftCache` when given.
+
 A verified match of track ``t`` (frame ``a``) to frame ``b`` becomes a new observation of ``t`` in
 ``b`` (and the other way round), so the points of the start are seen again at the end and the
 global bundle adjustment closes the loop.
@@ -23,9 +26,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.sfm.matching import sift_tracks
+from worker.pipeline.sfm.matching import SiftCache, mutual_matches, sift_tracks
 from worker.pipeline.sfm.tracks import TrackTable
-from worker.pipeline.track import fit_fundamental, mutual, ratio_matches
+from worker.pipeline.track import fit_fundamental
 
 ImageFn = Callable[[int], NDArray[np.uint8]]
 """Grey (H, W) uint8 image of a frame index."""
@@ -95,20 +98,30 @@ def _lk(a: NDArray[np.uint8], b: NDArray[np.uint8], p: NDArray[np.float64], gues
 
 
 def match_frames(
-    table: TrackTable, image: ImageFn, a: int, b: int, opts: LoopOptions, sift: cv2.SIFT
+    table: TrackTable,
+    image: ImageFn,
+    a: int,
+    b: int,
+    opts: LoopOptions,
+    sift: cv2.SIFT,
+    described: dict[int, NDArray[np.float32]] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """Verified matches between the tracked points of frames ``a`` and ``b``: (K,) track ids in
     ``a``, (K,) track ids in ``b``, (K, 2) refined positions of the ``a`` tracks in ``b`` and (K, 2)
-    of the ``b`` tracks in ``a``."""
+    of the ``b`` tracks in ``a``. ``described``: a cache of each frame's (K, 128) float32
+    descriptors at its tracked points (filled as frames are described)."""
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)))
     oa, ob = table.frame_obs(a), table.frame_obs(b)
     if len(oa) < opts.min_matches or len(ob) < opts.min_matches:
         return empty
     ia, ib = image(a), image(b)
     xa, xb = table.xy[oa], table.xy[ob]
-    da = _describe(ia, xa, opts.descriptor_size_px, sift)
-    db = _describe(ib, xb, opts.descriptor_size_px, sift)
-    pairs = mutual(ratio_matches(da, db, opts.ratio), ratio_matches(db, da, opts.ratio))
+    cache = {} if described is None else described
+    for f, img, xf in ((a, ia, xa), (b, ib, xb)):
+        if f not in cache:
+            cache[f] = _describe(img, xf, opts.descriptor_size_px, sift)
+    da, db = cache[a], cache[b]
+    pairs, _ = mutual_matches(da, db, opts.ratio)
     if len(pairs) < opts.min_matches:
         return empty
     pa, pb = xa[pairs[:, 0]], xb[pairs[:, 1]]
@@ -132,10 +145,15 @@ def match_frames(
 
 
 def close_loop(
-    table: TrackTable, image: ImageFn, keyframes: Sequence[int], opts: LoopOptions = LoopOptions()
+    table: TrackTable,
+    image: ImageFn,
+    keyframes: Sequence[int],
+    opts: LoopOptions = LoopOptions(),
+    cache: SiftCache | None = None,
 ) -> LoopResult:
     """Match the first ``opts.ends`` key-frames against the last ones (pairs that already share
-    tracks are skipped) and add the verified matches as observations (see the module docstring)."""
+    tracks are skipped) and add the verified matches as observations (see the module docstring).
+    ``cache``: SIFT features to reuse for the end key-frames (its reader must be ``image``'s)."""
     kf = list(keyframes)
     n = min(opts.ends, len(kf) // 3)
     out = LoopResult(table)
@@ -145,11 +163,12 @@ def close_loop(
     tracks: list[NDArray[np.int64]] = []
     frames: list[NDArray[np.int64]] = []
     xys: list[NDArray[np.float64]] = []
+    described: dict[int, NDArray[np.float32]] = {}
     for a in kf[:n]:
         for b in kf[-n:]:
             if table.n_shared(a, b) >= opts.min_matches:
                 continue
-            ta, tb, qb, qa = match_frames(table, image, a, b, opts, sift)
+            ta, tb, qb, qa = match_frames(table, image, a, b, opts, sift, described)
             if len(ta) == 0:
                 continue
             out.links.append((int(a), int(b), len(ta)))
@@ -162,7 +181,8 @@ def close_loop(
     # SIFT keypoints matched among the end key-frames, kept where a track spans both ends
     ends = kf[:n] + kf[-n:]
     pairs = [(a, b) for i, a in enumerate(ends) for b in ends[i + 1 :]]
-    new = sift_tracks(image, ends, pairs, ratio=0.8, ransac_px=opts.ransac_px, max_features=opts.max_features)
+    features = cache if cache is not None else SiftCache(image)
+    new = sift_tracks(features, ends, pairs, ratio=0.8, ransac_px=opts.ransac_px, max_features=opts.max_features)
     if len(new.track):
         first = np.isin(new.frame, kf[:n])
         both = (np.bincount(new.track, weights=first, minlength=new.track.max() + 1) > 0) & (

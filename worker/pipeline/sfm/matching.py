@@ -1,8 +1,14 @@
 """New tracks from SIFT matches between chosen pairs of frames (for loop closure and for photo
 sets whose tracks do not chain), with the track stage's own SIFT machinery: Lowe's ratio test and
-mutual best matches verified by a RANSAC fundamental matrix (``track.match_pair``), linked by
+mutual best matches verified by a RANSAC fundamental matrix (as ``track.match_pair``), linked by
 union-find (``track.link_tracks``), chains that break a matched pair's epipolar geometry dropped
-(``track.inconsistent_labels``)."""
+(``track.inconsistent_labels``).
+
+The nearest neighbours are found exactly, by brute force, but as one BLAS product per pair:
+``|a − b|² = |a|² + |b|² − 2 a·b`` gives both directions' two nearest neighbours (the forward and
+the backward ratio test) from one (N1, N2) distance matrix, about five times faster than two
+``cv2.BFMatcher.knnMatch`` calls. The SIFT features of each frame are computed once
+(:class:`SiftCache`) and shared by every pair and every caller that asks for the same number."""
 
 from __future__ import annotations
 
@@ -13,15 +19,16 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.configs import TrackConfig
 from worker.pipeline.track import (
+    MIN_RANSAC_POINTS,
     SIFT_MAX_FEATURES,
     Features,
+    PairMatch,
     PairMatches,
     SiftCounts,
+    fit_fundamental,
     inconsistent_labels,
     link_tracks,
-    match_pair,
     sift_features,
 )
 
@@ -32,6 +39,130 @@ CONTRAST_THRESHOLD = 0.01
 """SIFT's contrast threshold on the equalised images (OpenCV's default is 0.04)."""
 CLAHE_CLIP = 3.0
 """Clip limit of the local histogram equalisation before SIFT."""
+_ROW_BLOCK = 2048
+"""Rows of the distance matrix computed at once (bounds its memory to ``_ROW_BLOCK × N2`` floats)."""
+
+
+def _two_best(
+    s: NDArray[np.float32], a: NDArray[np.float32], b: NDArray[np.float32]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Per row of the (n, N2) scores ``s = a·b − |b|²/2`` (overwritten): the best column and the
+    (n, 2) float64 squared distances from the rows of ``a`` (n, D) to the best and the second best
+    rows of ``b`` (N2, D), recomputed directly (``inf`` without a second)."""
+    rows = np.arange(len(s))
+    j1 = np.argmax(s, axis=1)
+    dist = np.full((len(s), 2), np.inf)
+    # the distances again, directly and in float64 (the expansion loses digits to |a|²)
+    dist[:, 0] = _sq_dist(a, b[j1])
+    if s.shape[1] > 1:
+        s[rows, j1] = -np.inf
+        dist[:, 1] = _sq_dist(a, b[np.argmax(s, axis=1)])
+    return j1.astype(np.int64), dist
+
+
+def nearest_two(a: NDArray[np.float32], b: NDArray[np.float32]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Exact two nearest neighbours in ``b`` (N2, D) of each row of ``a`` (N1, D) under the L2 norm:
+    (N1,) int64 index of the nearest and (N1, 2) float64 squared distances to the nearest and the
+    second nearest (``inf`` when ``b`` has one row). Brute force as a BLAS product
+    (``argmin_j |a_i − b_j|² = argmax_j (a_i·b_j − |b_j|²/2)``), in blocks of rows."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    b = np.ascontiguousarray(b, dtype=np.float32)
+    half_n2 = 0.5 * np.einsum("ij,ij->i", b, b, dtype=np.float64).astype(np.float32)
+    best = np.zeros(len(a), np.int64)
+    dist = np.full((len(a), 2), np.inf)
+    if len(b) == 0:
+        return best, dist
+    for lo in range(0, len(a), _ROW_BLOCK):
+        hi = min(lo + _ROW_BLOCK, len(a))
+        s = a[lo:hi] @ b.T  # (n, N2) a·b
+        s -= half_n2[None, :]
+        best[lo:hi], dist[lo:hi] = _two_best(s, a[lo:hi], b)
+    return best, dist
+
+
+def _sq_dist(a: NDArray[np.float32], b: NDArray[np.float32]) -> NDArray[np.float64]:
+    """(N,) float64 squared distances between the rows of (N, D) ``a`` and (N, D) ``b``."""
+    d = a.astype(np.float64) - b
+    return np.einsum("ij,ij->i", d, d)
+
+
+def ratio_test(a: NDArray[np.float32], b: NDArray[np.float32], ratio: float) -> NDArray[np.int64]:
+    """(N1,) index into ``b`` of each ``a`` descriptor's nearest neighbour when it passes Lowe's
+    ratio test (nearest < ``ratio`` × second nearest distance), −1 where it does not or where ``b``
+    has fewer than two rows (the same answer as ``track.ratio_matches``, without OpenCV's matcher)."""
+    out = np.full(len(a), -1, np.int64)
+    if len(a) == 0 or len(b) < 2:
+        return out
+    best, dist = nearest_two(a, b)
+    ok = dist[:, 0] < ratio * ratio * dist[:, 1]
+    out[ok] = best[ok]
+    return out
+
+
+def mutual_matches(a: NDArray[np.float32], b: NDArray[np.float32], ratio: float) -> tuple[NDArray[np.int64], int]:
+    """(K, 2) int64 index pairs ``(i in a, j in b)`` that pass the ratio test both ways and are each
+    other's nearest neighbours (ordered by ``i``, as ``track.mutual``), and the number of forward
+    ratio-test matches."""
+    fwd = ratio_test(a, b, ratio)
+    i1 = np.flatnonzero(fwd >= 0)
+    # the backward test only matters for the descriptors of b that some forward match points at
+    targets = np.unique(fwd[i1])
+    bwd = np.full(len(b), -1, np.int64)
+    bwd[targets] = ratio_test(np.asarray(b)[targets], a, ratio)
+    i1 = i1[bwd[fwd[i1]] == i1]
+    return np.stack([i1, fwd[i1]], axis=1).astype(np.int64), int((fwd >= 0).sum())
+
+
+def verified_matches(
+    f1: Features, f2: Features, ratio: float, ransac_px: float, counts: SiftCounts
+) -> PairMatch | None:
+    """Mutual ratio-test matches between two images that are inliers of a RANSAC fundamental matrix
+    (``track.match_pair`` with :func:`mutual_matches`); ``None`` when fewer than
+    ``MIN_RANSAC_POINTS`` survive."""
+    pairs, n_fwd = mutual_matches(f1.desc, f2.desc, ratio)
+    counts.mutual += n_fwd - len(pairs)
+    fit = fit_fundamental(f1.xy[pairs[:, 0]], f2.xy[pairs[:, 1]], ransac_px)
+    if fit is None or int(fit[1].sum()) < MIN_RANSAC_POINTS:
+        counts.pairs_dropped += 1
+        return None
+    counts.ransac += int((~fit[1]).sum())
+    return PairMatch(pairs=pairs[fit[1]], F=fit[0])
+
+
+class SiftCache:
+    """SIFT keypoints and descriptors (Lowe 2004) of frames, each computed once per keypoint budget:
+    on the grey image, locally equalised first with ``equalise`` (CLAHE, Zuiderveld 1994), with
+    SIFT's ``contrast_threshold`` and ``nfeatures`` = the budget. (The strongest ``n`` of a larger
+    detection are the same keypoints, but SIFT returns them in another order, and the order steers
+    the RANSAC sampling of the pair's verification: a detection per budget keeps the matches
+    exactly as they were.)"""
+
+    def __init__(self, image: ImageFn, contrast_threshold: float = CONTRAST_THRESHOLD, equalise: bool = True):
+        self.image = image
+        self.contrast_threshold = contrast_threshold
+        self.clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8)) if equalise else None
+        self._store: dict[tuple[int, int], Features] = {}
+        self._gray: dict[int, NDArray[np.uint8]] = {}
+
+    @property
+    def computed(self) -> int:
+        """Detections run so far."""
+        return len(self._store)
+
+    def features(self, frame: int, max_features: int) -> Features:
+        """The strongest ``max_features`` SIFT features of ``frame`` ((N, 2) float32 xy, (N, 128)
+        float32 descriptors)."""
+        key = (int(frame), int(max_features))
+        if key not in self._store:
+            gray = self._gray.get(key[0])
+            if gray is None:
+                gray = self.image(key[0])
+                if self.clahe is not None:
+                    gray = np.asarray(self.clahe.apply(gray), np.uint8)
+                self._gray[key[0]] = gray
+            sift = cv2.SIFT.create(nfeatures=key[1], contrastThreshold=self.contrast_threshold)
+            self._store[key] = sift_features(gray, sift)
+        return self._store[key]
 
 
 @dataclass(frozen=True)
@@ -55,7 +186,7 @@ class NewTracks:
 
 
 def sift_tracks(
-    image: ImageFn,
+    image: ImageFn | SiftCache,
     frames: Sequence[int],
     pairs: Sequence[tuple[int, int]],
     ratio: float = 0.8,
@@ -66,25 +197,22 @@ def sift_tracks(
 ) -> NewTracks:
     """SIFT tracks over ``frames`` from the matches of ``pairs`` (frame indices, both in ``frames``).
 
-    With ``equalise`` the grey images are first equalised locally (CLAHE, Zuiderveld 1994) and
-    ``contrast_threshold`` (SIFT's, OpenCV default 0.04) is lowered: dark, matte, low-texture
-    objects (the Middlebury dino: ~150 keypoints an image with the defaults, ~1,200 this way) then
-    get enough keypoints for views ~23° apart to match. ``max_features``: the strongest keypoints
-    kept per image (matching costs grow with its square)."""
+    ``image``: a frame reader, or a :class:`SiftCache` whose features are reused (then
+    ``contrast_threshold`` and ``equalise`` are the cache's). With ``equalise`` the grey images are
+    first equalised locally (CLAHE, Zuiderveld 1994) and ``contrast_threshold`` (SIFT's, OpenCV
+    default 0.04) is lowered: dark, matte, low-texture objects (the Middlebury dino: ~150 keypoints
+    an image with the defaults, ~1,200 this way) then get enough keypoints for views ~23° apart to
+    match. ``max_features``: the strongest keypoints kept per image (matching costs grow with its
+    square)."""
     frames = [int(f) for f in frames]
     pos = {f: i for i, f in enumerate(frames)}
-    sift = cv2.SIFT.create(nfeatures=max_features, contrastThreshold=contrast_threshold)
-    clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8)) if equalise else None
-    features: list[Features] = [
-        sift_features(np.asarray(clahe.apply(image(f)), np.uint8) if clahe is not None else image(f), sift)
-        for f in frames
-    ]
-    cfg = TrackConfig(method="sift", sift_ratio=ratio, ransac_threshold=ransac_px)
+    cache = image if isinstance(image, SiftCache) else SiftCache(image, contrast_threshold, equalise)
+    features: list[Features] = [cache.features(f, max_features) for f in frames]
     counts = SiftCounts()
     matches: PairMatches = {}
     for a, b in pairs:
         i, j = sorted((pos[a], pos[b]))
-        m = match_pair(features[i], features[j], cfg, counts)
+        m = verified_matches(features[i], features[j], ratio, ransac_px, counts)
         if m is not None:
             matches[(i, j)] = m
     empty = NewTracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), {})

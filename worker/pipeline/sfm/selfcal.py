@@ -127,11 +127,13 @@ def choose_distortion(
     min_radius_k2: float = 0.35,
     min_gain: float = 0.02,
     max_nfev: int = 40,
+    ftol: float = 1e-8,
 ) -> DistortionChoice:
     """Add k1, then k2, to the refined intrinsics of an adjusted reconstruction where ``mode``
     (``auto``, ``none``, ``k1``, ``k1k2``) and the data allow (see the module docstring): in
     ``auto`` a term is kept when the normalised image radius is large enough, it lowers the RMSE
-    by at least ``min_gain`` (relative) and it does not sit at its bound ``K_BOUND``."""
+    by at least ``min_gain`` (relative) and it does not sit at its bound ``K_BOUND``. Each trial
+    adjustment stops after ``max_nfev`` steps or a relative cost decrease below ``ftol``."""
     f = float(recon.params[0])
     r_max = 0.5 * float(np.hypot(width, height)) / f
     fov = float(np.degrees(2 * np.arctan(r_max)))
@@ -140,7 +142,9 @@ def choose_distortion(
     if mode in ("k1", "k1k2"):
         terms = {"k1"} if mode == "k1" else {"k1", "k2"}
         out = recon.copy()
-        adjust(table, out, None, refine=refine | terms, fixed_frames=[gauge], max_nfev=max_nfev, k_bound=K_BOUND)
+        adjust(
+            table, out, None, refine=refine | terms, fixed_frames=[gauge], max_nfev=max_nfev, k_bound=K_BOUND, ftol=ftol
+        )
         return DistortionChoice(out, refine | terms, f"{' and '.join(sorted(terms))} estimated (distortion = {mode})")
     if r_max < min_radius_k1:
         return DistortionChoice(
@@ -165,6 +169,7 @@ def choose_distortion(
             fixed_frames=[gauge],
             max_nfev=max_nfev,
             k_bound=K_BOUND,
+            ftol=ftol,
         )
         rmse = _rmse(table, trial)
         value = float(trial.params[3 if term == "k1" else 4])
