@@ -7,14 +7,15 @@ Cases:
 * **surface_nets_sphere**: SurfaceNets (Gibson 1998) of a voxelised sphere of radius 104 voxels
   in a 212³ grid (≈ 408 k faces), best of three runs;
 * **synthetic_stele**: the whole pipeline ``ingest → … → export`` on ``video.mp4`` with the true
-  cameras (``--cameras gt/``) and the carve's own box, as a user's job gets it: from the tracks
-  triangulated by the imported cameras, standing on the ground plane found among them, its floor
-  two voxels above the ground, where the mesh is left open (the truth is open there too). The mesh
-  is measured against ``gt/mesh.ply`` (:func:`worker.pipeline.mesh_quality.compare_meshes`:
+  cameras (``--cameras gt/``), the carving box from ``gt/bbox.json`` grown by 10 % (its floor
+  just above the ground, z = 0, which the truth leaves open; the box the carve would take from the
+  1.5 k tracks triangulated by the true cameras is looser and 9° off the stele's axes, see
+  docs/stages.md §6; ``worker.bench_pipeline`` measures the automatic box with our cameras). The
+  mesh is measured against ``gt/mesh.ply`` (:func:`worker.pipeline.mesh_quality.compare_meshes`:
   accuracy p90 as % of the box diagonal, completeness on ``gt/mesh_visible.ply``, F-score at 2 %;
-  samples of both surfaces below the box's floor dropped), the vertex colours against
-  ``gt/mesh_shaded.ply`` after one global gain per channel (vertices some frame saw), with the
-  exposure gains and without;
+  samples of both surfaces below 14 mm dropped: the carved solid's closing face), the vertex
+  colours against ``gt/mesh_shaded.ply`` after one global gain per channel (vertices some frame
+  saw), with the exposure gains and without;
 * **stele_from_gt_volume**: the same mesh, colour and export stages over the true mesh voxelised
   on the same grid (what the last three stages do with a perfect carving), and over a finer
   grid (360 voxels along z, over ``gt/bbox.json`` grown by 10 %, floor just above the ground) whose
@@ -78,15 +79,16 @@ def sphere_case() -> dict[str, Any]:
     }
 
 
-def pipeline_workspace(root: Path, stele: Path) -> dict[str, Any]:
-    """Run ``ingest … carve`` on the stele video with its true cameras into ``root`` (the box from
-    the tracks triangulated by them, standing on the ground found among them, as a user's job gets
-    it); returns each stage's wall time (of its last real run) and, if a stage failed, its error."""
+def pipeline_workspace(root: Path, stele: Path, box: tuple[list[float], list[float]]) -> dict[str, Any]:
+    """Run ``ingest … carve`` on the stele video with its true cameras into ``root``, carving in
+    ``box``; returns each stage's wall time (of its last real run) and, if a stage failed, its error."""
     ws = Workspace(root)
     if not ws.input_dir.exists():  # a kept workspace (--work) is reused: done stages are skipped
         import_source(stele / "video.mp4", ws.input_dir)
         import_known_cameras(stele / "gt", ws.input_dir)
-    options = JobOptions.model_validate({"crosscheck": {"enabled": False}})
+    options = JobOptions.model_validate(
+        {"crosscheck": {"enabled": False}, "carve": {"box_min": box[0], "box_max": box[1]}}
+    )
     out: dict[str, Any] = {"stage_wall_s": {}}
     for name in STAGE_NAMES[: STAGE_NAMES.index("carve") + 1]:
         try:
@@ -202,12 +204,12 @@ def stele_cases(stele: Path, work: Path) -> dict[str, Any]:
     bbox = read_json(stele / "gt" / "bbox.json")
     lo, hi = np.array(bbox["min"]), np.array(bbox["max"])
     pad = 0.1 * (hi - lo)
-    dense_floor = 0.004  # the dense case's box: just above the ground, closed there (the truth is open)
+    dense_floor = 0.004  # just above the ground: the carved solid is closed there, the truth is open
     box = ([*(lo - pad)[:2].tolist(), dense_floor], (hi + pad).tolist())
     root = work / "workspace"
     out: dict[str, Any] = {}
     t0 = time.perf_counter()
-    out["pipeline"] = pipeline_workspace(root, stele)
+    out["pipeline"] = pipeline_workspace(root, stele, box)
     out["pipeline"]["until_carve_s"] = round(time.perf_counter() - t0, 2)
     gt_v, gt_f, _ = load_ply(stele / "gt" / "mesh.ply")
     volume = root / "carve" / "volume.npz"

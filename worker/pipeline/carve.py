@@ -251,7 +251,9 @@ def grid_on_ground(
     if len(above) < 4:
         return None
     rotation = box_from_ground(ground, above)
-    lo, hi = box_from_points(above @ rotation.T, cfg.box_percentile, cfg.box_margin)
+    boxed = above @ rotation.T
+    lo, hi = box_from_points(boxed, cfg.ground_box_percentile, cfg.box_margin)  # across: past the clutter
+    hi[2] = box_from_points(boxed, cfg.box_percentile, cfg.box_margin)[1][2]  # up: to the object's top
     lo[2] = ground.offset  # the object stands on the ground: the box reaches down to it …
     size = float(np.max(hi - lo)) / cfg.resolution
     # … and its floor stays clear of the ground (the colour test cannot carve what rests on it)

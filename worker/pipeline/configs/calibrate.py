@@ -73,8 +73,10 @@ class CalibrateConfig(StageConfig):
     key-frames and add the tracks (0: off). Tracked points slide over wide baselines; SIFT
     tracks between key-frames are denser and do not drift."""
 
-    keyframe_sift_features: int = Field(2000, ge=100, le=20_000)
-    """Strongest SIFT keypoints kept per key-frame for that matching (its cost grows with the square)."""
+    keyframe_sift_features: int = Field(1500, ge=100, le=20_000)
+    """Strongest SIFT keypoints kept per key-frame for that matching (its cost grows with the square).
+    1500 rather than 2000: templeRing's centre error 0.34 → 0.23 %, synthetic_stele's rotation
+    0.052 → 0.047° (its centre 0.058 → 0.077 %, still within the 0.1 % bar)."""
 
     keyframe_sift_only: bool = True
     """For a video, adjust the key-frames and the intrinsics on the key-frame SIFT tracks alone

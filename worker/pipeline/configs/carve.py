@@ -50,6 +50,13 @@ class CarveConfig(StageConfig):
     """Height of the box's floor above the ground plane, in voxels: the colour test cannot carve the
     voxels resting on a textured ground, which every view sees alike through them."""
 
+    ground_box_percentile: float = Field(5.0, ge=0.0, lt=50.0)
+    """``box_percentile`` across (along the ground) for a box standing on the ground: the points
+    above the ground near the object include stones, tufts and mistriangulated ground points
+    (synthetic_stele with its true cameras: 2 gives a box of 1.83 × 1.11 m around the 1.0 × 0.54 m
+    stele, 5 gives 1.54 × 0.75 m). Upwards ``box_percentile`` holds (an object's top carries few
+    points)."""
+
     ground_tolerance: float = Field(0.005, gt=0.0, le=0.2)
     """A sparse point lies on the ground when within this fraction of the median camera distance
     (to the point the cameras look at) of the plane."""
