@@ -3,7 +3,7 @@ auto-exposure and white-balance drift (Sainz et al. 2003 name it as what breaks 
 
 Model: the colour of tracked point p in frame f is ``c[p, f] = e[f] * a[p]`` per channel, with
 ``e`` the frame's exposure relative to a reference frame and ``a`` the point's colour there. In
-logarithms this is a two-way additive model, fitted by iteratively reweighted sparse least
+logarithms this is a two-way additive model, fitted by iteratively reweighted least
 squares with a Cauchy loss (Holland & Welsch 1977), which shrugs off occlusions, specularities
 and sliding tracks. The stored
 ``gain`` is ``1 / e``: multiplying a frame's pixel values by it brings the frame to the reference.
@@ -19,6 +19,7 @@ Frames without enough samples get the gain interpolated from their neighbours.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,9 @@ from worker.pipeline.workspace import read_json, write_json_atomic
 
 MIN_SAMPLES = 10
 """A frame needs this many usable track samples for its own gain."""
+
+READ_THREADS = 2
+"""Frames decoded and sampled at once."""
 
 
 def sample_colours(image: NDArray[Any], xy: NDArray[np.float32], radius: int) -> NDArray[np.float64]:
@@ -60,19 +64,26 @@ def colour_table(
     tid, frame, xy = tracks["track_id"], tracks["frame"], tracks["xy"]
     n_tracks = int(tid.max()) + 1 if len(tid) else 0
     table = np.full((n_tracks, len(frames), 3), np.nan)
-    for f, entry in enumerate(frames):
+
+    def sample(f: int) -> NDArray[np.float64] | None:
         sel = frame == f
         if not sel.any():
-            continue
-        image = cv2.imread(str(root / "frames" / entry["file"]), cv2.IMREAD_COLOR)
+            return None
+        image = cv2.imread(str(root / "frames" / frames[f]["file"]), cv2.IMREAD_COLOR)
         if image is None:
-            raise StageError(f"frame {entry['file']} cannot be read")
+            raise StageError(f"frame {frames[f]['file']} cannot be read")
         colours = sample_colours(image, xy[sel], cfg.patch_radius)
         bad = np.any((colours < cfg.min_level) | (colours > cfg.max_level), axis=1)
         colours[bad] = np.nan
-        table[tid[sel], f] = colours
-        if f % 10 == 0:
-            progress(0.8 * f / len(frames), f"sampling colours: frame {f + 1}/{len(frames)}")
+        return colours
+
+    # decoding and blurring release the GIL: two frames at a time, in order
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
+        for f, colours in enumerate(pool.map(sample, range(len(frames)))):
+            if colours is not None:
+                table[tid[frame == f], f] = colours
+            if f % 10 == 0:
+                progress(0.8 * f / len(frames), f"sampling colours: frame {f + 1}/{len(frames)}")
     return table
 
 
@@ -80,36 +91,47 @@ def fit_log_exposure(
     log_c: NDArray[np.float64], reference: int, iterations: int, scale: float = 0.05
 ) -> NDArray[np.float64]:
     """Fit ``log_c[p, f] = log_e[f] + log_a[p]`` (one channel, NaN = missing) by robust least squares:
-    iteratively reweighted (Cauchy weights, ``scale`` in log units ≈ 5 %) sparse solves with
+    iteratively reweighted (Cauchy weights, ``scale`` in log units ≈ 5 %) exact solves with
     ``log_e[reference] = 0``. Returns (F,) ``log_e`` (NaN for frames with no data).
+
+    Each solve eliminates the points from the normal equations (the Schur complement on the
+    frames, as in bundle adjustment): with ``B[p, f]`` the weight of point p in frame f, ``W``
+    the points' and ``D`` the frames' weight sums, ``(D − Bᵀ W⁻¹ B) e = c − Bᵀ W⁻¹ b`` is an
+    F × F system, solved directly (240 frames: milliseconds, where an iterative sparse solver over
+    frames and points took seconds).
 
     A direct solve matters: alternating medians (median polish) only pass information one frame
     per sweep along the chain of overlapping tracks and leave a drift that grows along the video.
     """
     from scipy.sparse import csr_matrix
-    from scipy.sparse.linalg import lsqr
 
     n_points, n_frames = log_c.shape
     p_idx, f_idx = np.nonzero(np.isfinite(log_c))
     values = log_c[p_idx, f_idx]
-    # unknowns: log_e for every frame but the reference, then log_a for every point
-    cols_e = np.where(f_idx < reference, f_idx, f_idx - 1)
-    keep_e = f_idx != reference
-    rows = np.arange(len(values))
-    data = np.concatenate([np.ones(int(keep_e.sum())), np.ones(len(values))])
-    r = np.concatenate([rows[keep_e], rows])
-    c = np.concatenate([cols_e[keep_e], (n_frames - 1) + p_idx])
     weights = np.ones(len(values))
-    x = np.zeros(n_frames - 1 + n_points)
-    for _ in range(max(iterations // 4, 2)):
-        w = np.sqrt(weights)
-        A = csr_matrix((data * w[r], (r, c)), shape=(len(values), n_frames - 1 + n_points))
-        x = lsqr(A, values * w, atol=1e-10, btol=1e-10, iter_lim=5000, x0=x)[0]
-        resid = A @ x / np.maximum(w, 1e-12) - values
-        weights = 1.0 / (1.0 + (resid / scale) ** 2)
-    log_e = np.insert(x[: n_frames - 1], reference, 0.0)
+    e = np.zeros(n_frames)
     seen = np.zeros(n_frames, bool)
     seen[f_idx] = True
+    free = seen.copy()
+    free[reference] = False  # log_e[reference] = 0
+    for _ in range(max(iterations // 4, 2)):
+        B = csr_matrix((weights, (p_idx, f_idx)), shape=(n_points, n_frames))
+        W = np.asarray(B.sum(axis=1)).ravel()
+        D = np.asarray(B.sum(axis=0)).ravel()
+        b = np.bincount(p_idx, weights=weights * values, minlength=n_points)
+        c = np.bincount(f_idx, weights=weights * values, minlength=n_frames)
+        inv_w = np.where(W > 0, 1.0 / np.maximum(W, 1e-300), 0.0)
+        scaled = B.multiply(inv_w[:, None]).tocsr()  # W⁻¹ B
+        S = np.diag(D) - (B.T @ scaled).toarray()
+        rhs = c - scaled.T @ b
+        S_ff = S[np.ix_(free, free)]
+        ridge = 1e-12 * max(float(np.abs(np.diag(S_ff)).max(initial=1.0)), 1.0)
+        e = np.zeros(n_frames)
+        e[free] = np.linalg.solve(S_ff + ridge * np.eye(int(free.sum())), rhs[free])
+        a = inv_w * (b - B @ e)
+        resid = e[f_idx] + a[p_idx] - values
+        weights = 1.0 / (1.0 + (resid / scale) ** 2)
+    log_e = e.copy()
     log_e[~seen] = np.nan
     return log_e
 
