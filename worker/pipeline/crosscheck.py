@@ -207,11 +207,18 @@ def run_pycolmap(
         _link_images(keyframes, frames_dir, images)
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = cfg.camera_model
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = cfg.max_features
         progress(0.1, f"pycolmap: SIFT features of {len(files)} key-frames")
         t0 = time.perf_counter()
         with _step("feature extraction"):
             pycolmap.extract_features(
-                database, images, image_names=files, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader
+                database,
+                images,
+                image_names=files,
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=extraction,
             )
         t1 = time.perf_counter()
         progress(0.35, "pycolmap: matching")

@@ -44,6 +44,12 @@ class CrosscheckConfig(StageConfig):
     the number of matched pairs: on the 240-frame stele, 16 key-frames take ~25 s here, 20 take
     39 s, all 43 over 10 min)."""
 
+    max_features: int = Field(2048, ge=256, le=65_536)
+    """Most SIFT features pycolmap extracts per key-frame (COLMAP's default is 8192). Matching
+    time grows with the square: on the stele's 16 key-frames (about 4.7 k found), exhaustive
+    matching took 14 s with 8192, 12 s with 4096 and 5 s with 2048. pycolmap agreed with ours as
+    well at 2048: rotation 0.067° against 0.064° with 4096."""
+
     fallback_step: int = Field(0, ge=0)
     """Without a key-frame list in ``reports/calibrate.json``, take every n-th frame (``0``:
     the smallest step that gives at most ``max_images`` frames)."""
