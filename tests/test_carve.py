@@ -174,6 +174,7 @@ def test_gl_kernels_match_the_numpy_reference() -> None:
         log_gl, log_ref = run_sweeps(gl, 0, 30, True), run_sweeps(ref, 0, 30, True)
         assert log_gl.converged and log_ref.converged
         assert log_gl.report()["carved_per_sweep"] == log_ref.report()["carved_per_sweep"]
+        assert log_gl.report()["tested_per_sweep"] == log_ref.report()["tested_per_sweep"]
         assert sum(log_ref.report()["carved_per_sweep"]) > 0.3 * grid.count
         np.testing.assert_array_equal(gl.occupancy(), ref.occupancy())
     finally:
@@ -196,6 +197,25 @@ def test_silhouette_precarve_matches_the_reference(scene: tuple[list, list, list
         assert iou3(occ, truth) > 0.8
     finally:
         gl.release()
+
+
+def test_splats_with_and_without_the_read_before_the_atomic(scene: tuple[list, list, list]) -> None:
+    """The two splat variants (bare ``atomicMin``, as on llvmpipe; read first and skip the atomic
+    when it would not lower the pixel, as on a GPU) give the reference's depth maps."""
+    images, views, _ = scene
+    grid = grid_for_box(*BOX, 21)
+    occ = true_sphere(grid).astype(np.uint8)
+    ref = NumpyCarver(grid, views, images, KernelParams(), occupancy=occ)
+    ref.render_start_depth()
+    assert np.isfinite(ref.d_start).mean() > 0.05
+    for atomic_only in (True, False):
+        gl = GLCarver(grid, views, images, KernelParams(), occupancy=occ, atomic_only=atomic_only)
+        try:
+            assert gl.atomic_only is atomic_only
+            gl.render_start_depth()
+            np.testing.assert_array_equal(gl.depth_maps("start"), ref.d_start)
+        finally:
+            gl.release()
 
 
 def test_dispatch_beyond_the_work_group_limit(scene: tuple[list, list, list]) -> None:
@@ -244,11 +264,17 @@ def test_carves_the_sphere(tmp_path: Path, scene: tuple[list, list, list]) -> No
     assert iou3(np.ones_like(truth), truth) < 0.15
     score = iou3(occ, truth)
     assert score > 0.7, score
-    # the report: plane sweeps until no change, per-sweep figures
+    # the report: plane sweeps until a sweep carves under 0.1 % of the solid voxels, per-sweep figures
     assert report["converged"] is True
     carved = report["carved_per_sweep"]
-    assert isinstance(carved, list) and carved[-1] == 0 and sum(carved) > 0
+    assert isinstance(carved, list) and sum(carved) > 0
+    assert carved[-1] == 0 or (report["stopped_early"] and carved[-1] < 0.001 * (report["solid_voxels"] + carved[-1]))
     assert len(report["time_per_sweep_s"]) == report["sweeps"] == len(carved)
+    # the paper's rule (min_carved_fraction 0): sweeps until one carves nothing
+    report0, vol0 = run_carve(tmp_path / "job", cfg.model_copy(update={"min_carved_fraction": 0.0}))
+    assert report0["carved_per_sweep"][-1] == 0 and report0["stopped_early"] is False
+    assert report0["sweeps"] >= report["sweeps"]
+    assert iou3(vol0["occupancy"].astype(bool), truth) > 0.7
     assert report["solid_voxels"] == int(occ.sum())
     assert report["silhouette"]["used"] is False
     # the automatic mean-colour threshold follows the painted cells' strong edges (12 carves it all)

@@ -53,6 +53,12 @@ def renderer(ctx: moderngl.Context) -> str:
     return f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
 
 
+def is_llvmpipe(ctx: moderngl.Context) -> bool:
+    """Whether the context renders on Mesa's llvmpipe (the CPU), where the splats are faster with
+    bare atomics (:func:`~worker.pipeline.carving.shaders.source`, ``atomic_only``)."""
+    return "llvmpipe" in str(ctx.info["GL_RENDERER"]).lower()
+
+
 def _set(prog: moderngl.ComputeShader, name: str, value: Any) -> None:
     """Set uniform ``name`` when the compiled program still has it (unused ones are dropped)."""
     with contextlib.suppress(KeyError):
@@ -99,7 +105,10 @@ class GLCarver:
         params: KernelParams,
         occupancy: NDArray[np.uint8] | None = None,
         ctx: moderngl.Context | None = None,
+        atomic_only: bool | None = None,
     ) -> None:
+        """``atomic_only``: splat with bare atomics (default: on llvmpipe only; the depth maps
+        are the same either way)."""
         self.ctx = ctx or shared_context()
         self.grid = grid
         self.params = params
@@ -111,9 +120,21 @@ class GLCarver:
         self.list_capacity = max(
             a * b for a, b in ((grid.dims[0], grid.dims[1]), (grid.dims[0], grid.dims[2]), (grid.dims[1], grid.dims[2]))
         )
+        self.atomic_only = is_llvmpipe(self.ctx) if atomic_only is None else atomic_only
         self.programs = {
-            name: self.ctx.compute_shader(shaders.source(name, nv, nb, self.list_capacity))
-            for name in ("splat_range", "splat_list", "compact", "test", "apply", "debug_project", "debug_hist")
+            name: self.ctx.compute_shader(
+                shaders.source(name, nv, nb, self.list_capacity, atomic_only=self.atomic_only)
+            )
+            for name in (
+                "splat_range",
+                "splat_list",
+                "compact",
+                "test",
+                "apply",
+                "finish",
+                "debug_project",
+                "debug_hist",
+            )
         }
         self.work = self.ctx.buffer(reserve=4 * (8 + 2 * self.list_capacity))
         self._reset_work()
@@ -121,6 +142,8 @@ class GLCarver:
         self.occ = self.ctx.buffer(pack_bits(occ))
         self.flags = self.ctx.buffer(reserve=len(pack_bits(occ)))
         self.flags.clear()
+        self.listed = self.ctx.buffer(reserve=len(pack_bits(occ)))
+        self.listed.clear()
         depth_bytes = self.V * self.H * self.W * 4
         self.d_start = self.ctx.buffer(reserve=depth_bytes)
         self.d_inc = self.ctx.buffer(reserve=depth_bytes)
@@ -161,6 +184,7 @@ class GLCarver:
         self.occ.bind_to_storage_buffer(0)
         self.d_start.bind_to_storage_buffer(1)
         (target_depth or self.d_inc).bind_to_storage_buffer(2)
+        self.listed.bind_to_storage_buffer(3)
         (cams or self.cams).bind_to_uniform_block(0)
         self.flags.bind_to_storage_buffer(4)
         self.counts.bind_to_storage_buffer(5)
@@ -212,25 +236,32 @@ class GLCarver:
         self.ctx.memory_barrier()
 
     def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Per slice: compact (list A ← the solid surface voxels) → test (over A, indirect) →
+        apply (over A: carve, list B ← the slice's surface left) → finish (count, empty A) →
+        splat (over B, indirect), a memory barrier after each."""
         n = self.grid.dims[axis]
         self.d_inc.write(self.inf_depth)
         self.counts.clear()
         self.flags.clear()
+        self.listed.clear()
         self._reset_work()
         self._bind()
         compact, test, apply = self.programs["compact"], self.programs["test"], self.programs["apply"]
-        splat = self.programs["splat_list"]
+        finish, splat = self.programs["finish"], self.programs["splat_list"]
         _set(test, "axis", axis)
         _set(test, "dir", direction)
+        _set(apply, "axis", axis)
         for pos, k in enumerate(slice_order(n, direction)):
             _set(test, "slot", pos)
-            _set(apply, "slot", pos)
+            _set(finish, "slot", pos)
             _set(test, "plane", float(slice_plane(self.grid, axis, k)))
             dispatch(compact, self._slice_range(compact, axis, k))
             self.ctx.memory_barrier()
             test.run_indirect(self.work, 0)
             self.ctx.memory_barrier()
-            dispatch(apply, self._slice_range(apply, axis, k))
+            apply.run_indirect(self.work, 0)
+            self.ctx.memory_barrier()
+            finish.run(1, 1, 1)
             self.ctx.memory_barrier()
             splat.run_indirect(self.work, 12)
             self.ctx.memory_barrier()
@@ -349,7 +380,17 @@ class GLCarver:
 
     def release(self) -> None:
         """Free the GPU buffers and programs (the context stays)."""
-        for obj in (self.occ, self.flags, self.d_start, self.d_inc, self.cams, self.img, self.counts, self.work):
+        for obj in (
+            self.occ,
+            self.flags,
+            self.listed,
+            self.d_start,
+            self.d_inc,
+            self.cams,
+            self.img,
+            self.counts,
+            self.work,
+        ):
             obj.release()
         for prog in self.programs.values():
             prog.release()

@@ -8,13 +8,16 @@ that the same kernel runs over a slice or the whole grid; invocation ``n`` is
 
 Buffers: occupancy bits (voxel ``(i·Y + j)·Z + k``, bit ``n & 31`` of word ``n >> 5``), depth maps
 as float bits (``atomicMin`` on the bits of non-negative floats orders them as floats), images
-packed ``B | G << 8 | R << 16`` per pixel, carve flags (bits), counters; the camera rows
+packed ``B | G << 8 | R << 16`` per pixel, carve flags (bits), listed bits (the voxels put in
+a work list this sweep), counters; the camera rows
 (:func:`~worker.pipeline.carving.views.camera_table`, 7 ``vec4`` each) in a uniform block.
 
 Written for SIMD execution (llvmpipe runs 8 invocations per AVX2 lane group): loops over views
 and bins have uniform bounds and indices, so per-invocation arrays are indexed statically; the
 linear histogram binning adds ``max(0, 1 − |pos − b|)`` to every bin ``b`` rather than
-scattering into two.
+scattering into two. The exception is the colour test's loop over pairs of views: it runs over the
+``n`` views that see the voxel, packed (per-invocation bounds), which on llvmpipe costs far less
+than masking all ``V(V − 1)/2`` pairs.
 """
 
 from __future__ import annotations
@@ -31,10 +34,12 @@ layout(local_size_x = @LOCAL@) in;
 #define NH (3 * NB)
 #define MAXF @MAXF@
 #define NCAM @NCAM@
+@DEFINES@
 
 layout(std430, binding = 0) buffer Occ { uint occ[]; };
 layout(std430, binding = 1) buffer DepthStart { uint dstart[]; };
 layout(std430, binding = 2) buffer DepthInc { uint dinc[]; };
+layout(std430, binding = 3) buffer Listed { uint listed[]; };
 layout(std140, binding = 0) uniform CamBlock { vec4 camv[NCAM * 7]; };
 layout(std430, binding = 4) buffer Flags { uint flags[]; };
 layout(std430, binding = 5) buffer Counts { uint counts[]; };
@@ -183,7 +188,11 @@ void splat_voxel(ivec3 c, uint nb6) {
         for (int y = y0; y <= y1; ++y) {
             for (int x = x0; x <= x1; ++x) {
                 uint q = b + uint(y * W + x);
+#ifdef ATOMIC_ONLY
+                atomicMin(dinc[q], zb);
+#else
                 if (dinc[q] > zb) atomicMin(dinc[q], zb);
+#endif
             }
         }
     }
@@ -211,50 +220,70 @@ void main() {
 """
 
 _COMPACT = """
-// list A <- the solid surface voxels of the enumerated range (a slice); resets list B
+// list A <- the solid surface voxels of the enumerated range (a slice), each marked in the
+// listed bits; resets list B
 void main() {
     if (gl_GlobalInvocationID.x + offset == 0u) { work[WORK_NB] = 0u; work[WORK_CMD_B] = 0u; }
     ivec3 c;
     if (!invocation_voxel(c)) return;
     if (!occupied(c) || !is_surface(neighbours(c))) return;
+    uint v = vindex(c);
+    atomicOr(listed[v >> 5], 1u << (v & 31u));
     uint i = atomicAdd(work[WORK_NA], 1u);
-    work[WORK_LIST_A + i] = vindex(c);
+    work[WORK_LIST_A + i] = v;
     atomicMax(work[WORK_CMD_A], (i + uint(LOCAL)) / uint(LOCAL));
 }
 """
 
 _APPLY = """
-uniform int slot;
+uniform int axis;
 
-// carve the flagged voxels of the range (a slice) and put the solid surface voxels left into
-// list B: a voxel is on the surface when a neighbour is empty or being carved now; resets list A
+void append_b(uint v) {
+    uint k = atomicAdd(work[WORK_NB], 1u);
+    work[WORK_LIST_B + k] = v;
+    atomicMax(work[WORK_CMD_B], (k + uint(LOCAL)) / uint(LOCAL));
+}
+
+// over list A (indirect dispatch): carve the flagged voxels and put the solid surface voxels of
+// the slice left into list B. A kept voxel of A stays on the surface; a solid voxel not in A had
+// six solid neighbours, and joins the surface when one in the slice is carved now (its neighbours
+// in the other slices are not carved in this slice's step): the carved voxel's unflagged solid
+// in-slice neighbours join B once each (claimed through the listed bits, A's already set)
 void main() {
-    if (gl_GlobalInvocationID.x + offset == 0u) {
-        counts[2 * slot] = work[WORK_NA];
-        work[WORK_NA] = 0u;
-        work[WORK_CMD_A] = 0u;
-    }
-    ivec3 c;
-    if (!invocation_voxel(c)) return;
-    if (!occupied(c)) return;
-    uint i = vindex(c);
+    uint id = gl_GlobalInvocationID.x;
+    if (id >= work[WORK_NA]) return;
+    uint i = work[WORK_LIST_A + id];
     uint bit = 1u << (i & 31u);
-    if ((flags[i >> 5] & bit) != 0u) {
-        atomicAnd(occ[i >> 5], ~bit);
+    if ((flags[i >> 5] & bit) == 0u) {
+        append_b(i);
         return;
     }
-    bool open = false;
+    atomicAnd(occ[i >> 5], ~bit);
+    ivec3 c = voxel_of(i);
     for (int a = 0; a < 3; ++a) {
+        if (a == axis) continue;
         for (int s = -1; s <= 1; s += 2) {
             ivec3 n = c;
             n[a] += s;
-            if (!occupied(n) || flagged(n)) open = true;
+            if (any(lessThan(n, ivec3(0))) || any(greaterThanEqual(n, dims))) continue;
+            uint j = vindex(n);
+            uint nbit = 1u << (j & 31u);
+            if ((flags[j >> 5] & nbit) != 0u || (occ[j >> 5] & nbit) == 0u) continue;
+            if ((atomicOr(listed[j >> 5], nbit) & nbit) == 0u) append_b(j);
         }
     }
-    if (!open) return;
-    uint k = atomicAdd(work[WORK_NB], 1u);
-    work[WORK_LIST_B + k] = i;
-    atomicMax(work[WORK_CMD_B], (k + uint(LOCAL)) / uint(LOCAL));
+}
+"""
+
+_FINISH = """
+uniform int slot;
+
+// after a slice: its count of tested voxels; list A emptied (one work group, one invocation)
+void main() {
+    if (gl_LocalInvocationIndex != 0u) return;
+    counts[2 * slot] = work[WORK_NA];
+    work[WORK_NA] = 0u;
+    work[WORK_CMD_A] = 0u;
 }
 """
 
@@ -355,38 +384,43 @@ void main() {
     ivec3 c = voxel_of(work[WORK_LIST_A + id]);
     uint nb6 = neighbours(c);
     vec3 X = centre(c);
+    // the seeing views' normalised histograms and mean colours, packed in view order (n of them)
     float hs[NV * NH];
     vec3 ms[NV];
-    bool seen[NV];
     int n = 0;
     for (int v = 0; v < NV; ++v) {
         float h[NH];
-        int cnt = view_histogram(v, X, nb6, use_inc(v), h, ms[v]);
-        seen[v] = cnt >= min_pixels;
-        if (seen[v]) {
-            normalise(h);
-            n += 1;
-        }
-        for (int b = 0; b < NH; ++b) hs[v * NH + b] = h[b];
+        vec3 m;
+        int cnt = view_histogram(v, X, nb6, use_inc(v), h, m);
+        if (cnt < min_pixels) continue;
+        normalise(h);
+        for (int b = 0; b < NH; ++b) hs[n * NH + b] = h[b];
+        ms[n] = m;
+        n += 1;
     }
     if (n < min_views) return;
+    precise float needf = ceil(partner * float(n - 1));
+    int need = int(needf);
+    precise float lim = minfrac * float(n);
+    // pairs of seeing views only; row i's count agree[i] is final once row i is done, so the
+    // verdict is known as soon as the consistent views reach lim or can no longer reach it
     int agree[NV];
     for (int i = 0; i < NV; ++i) agree[i] = 0;
-    for (int i = 0; i < NV; ++i) {
-        for (int j = i + 1; j < NV; ++j) {
-            if (!(seen[i] && seen[j])) continue;
+    int good = 0;
+    for (int i = 0; i < n; ++i) {
+        float hi[NH];
+        for (int b = 0; b < NH; ++b) hi[b] = hs[i * NH + b];
+        for (int j = i + 1; j < n; ++j) {
             precise float r = 0.0;
-            for (int b = 0; b < NH; ++b) r = r + hs[i * NH + b] * hs[j * NH + b];
+            for (int b = 0; b < NH; ++b) r = r + hi[b] * hs[j * NH + b];
             vec3 dm = abs(ms[i] - ms[j]);
             float dmax = max(max(dm.x, dm.y), dm.z);
             if (r >= corr && dmax <= ctol) { agree[i] += 1; agree[j] += 1; }
         }
+        if (agree[i] >= need) good += 1;
+        if (float(good) >= lim) return;
+        if (float(good + n - 1 - i) < lim) break;
     }
-    precise float needf = ceil(partner * float(n - 1));
-    int need = int(needf);
-    int good = 0;
-    for (int i = 0; i < NV; ++i) good += (seen[i] && agree[i] >= need) ? 1 : 0;
-    precise float lim = minfrac * float(n);
     if (float(good) >= lim) return;
     uint i = vindex(c);
     atomicOr(flags[i >> 5], 1u << (i & 31u));
@@ -470,16 +504,22 @@ KERNELS: dict[str, tuple[str, ...]] = {
     "compact": (_COMPACT,),
     "test": (_HIST, _TEST),
     "apply": (_APPLY,),
+    "finish": (_FINISH,),
     "silhouette": (_SILHOUETTE,),
     "debug_project": (_DEBUG_PROJECT,),
     "debug_hist": (_HIST, _DEBUG_HIST),
 }
 
 
-def source(kernel: str, nv: int, nb: int, list_capacity: int, ncam: int | None = None) -> str:
+def source(
+    kernel: str, nv: int, nb: int, list_capacity: int, ncam: int | None = None, atomic_only: bool = False
+) -> str:
     """The GLSL source of ``kernel`` for ``nv`` colour-test views, ``nb`` bins per channel, work
     lists of ``list_capacity`` voxels, and ``ncam`` cameras in the camera block (default ``nv``;
-    the silhouette kernel's own count)."""
+    the silhouette kernel's own count). ``atomic_only``: the splats update a depth pixel by
+    ``atomicMin`` alone, without reading it first to skip the atomic when it would not lower
+    it (the same depths either way; faster on llvmpipe, where a read costs about what the atomic
+    costs, while a GPU gains by skipping most atomics)."""
     head = _HEADER
     values = {
         "LOCAL": LOCAL_SIZE,
@@ -488,6 +528,7 @@ def source(kernel: str, nv: int, nb: int, list_capacity: int, ncam: int | None =
         "MAXF": MAX_FOOTPRINT,
         "NCAM": ncam or nv,
         "LISTCAP": list_capacity,
+        "DEFINES": "#define ATOMIC_ONLY" if atomic_only else "",
     }
     for key, value in values.items():
         head = head.replace(f"@{key}@", str(value))
