@@ -11,7 +11,9 @@ image set, its position), lossless PNG, and ``frames/index.json`` (see docs/work
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,12 @@ from worker.pipeline.runner import StageError
 from worker.pipeline.workspace import Workspace, read_json, write_json_atomic
 
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+
+WRITE_THREADS = 2
+"""Frames encoded and written at once while the next ones decode."""
+
+MAX_PENDING_WRITES = 8
+"""Most decoded frames waiting to be written (bounds the memory held)."""
 
 
 def deinterlace(frame: np.ndarray, mode: str) -> np.ndarray:
@@ -133,6 +141,20 @@ def run(root: Path, out: Path, cfg: IngestConfig, progress: ProgressFn) -> dict[
     kept: list[dict[str, Any]] = []
     decoded = dropped_dup = 0
     previous: np.ndarray | None = None
+    pending: deque[tuple[dict[str, Any], Future[float]]] = deque()
+
+    def store(image: np.ndarray, file: str) -> float:
+        """Write one frame (PNG encoding releases the GIL) and return its sharpness."""
+        if not cv2.imwrite(str(frames_dir / file), image, PNG_PARAMS):
+            raise StageError(f"could not write {file} (disk full?)")
+        return round(sharpness(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)), 3)
+
+    def settle(limit: int) -> None:
+        while len(pending) > limit:
+            entry, future = pending.popleft()
+            entry["blur"] = future.result()
+
+    pool = ThreadPoolExecutor(max_workers=WRITE_THREADS)
     try:
         for number, frame in enumerate(frames, start=1):
             decoded = number
@@ -144,25 +166,27 @@ def run(root: Path, out: Path, cfg: IngestConfig, progress: ProgressFn) -> dict[
             previous = frame
             image = deinterlace(frame, cfg.deinterlace) if source == "video" else frame
             file = f"frame_{number:05d}.png"
-            if not cv2.imwrite(str(frames_dir / file), image, PNG_PARAMS):
-                raise StageError(f"could not write {file} (disk full?)")
             fps = info["fps"]
-            kept.append(
-                {
-                    "index": len(kept),
-                    "file": file,
-                    "name": names[number - 1] if names else file,
-                    "frame_number": number,
-                    "time_s": round((number - 1) / fps, 6) if fps else None,
-                    "blur": round(sharpness(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)), 3),
-                }
-            )
+            entry = {
+                "index": len(kept),
+                "file": file,
+                "name": names[number - 1] if names else file,
+                "frame_number": number,
+                "time_s": round((number - 1) / fps, 6) if fps else None,
+                "blur": None,
+            }
+            kept.append(entry)
+            pending.append((entry, pool.submit(store, image, file)))
+            settle(MAX_PENDING_WRITES)
             if len(kept) >= cfg.max_frames:
                 break
             if number % 5 == 0:
                 progress(min(number / expected, 0.99), f"decoded {number} frames")
+        settle(0)
     except InputError as exc:
         raise StageError(str(exc)) from exc
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     if not kept:
         raise StageError("no frame could be decoded from the input")
     if len(kept) < 2:
