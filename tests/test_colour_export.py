@@ -329,6 +329,18 @@ def test_viewer_files(exported: tuple[Path, dict[str, Any]]) -> None:
     assert len(thin["xyz"]) == 10 and thin["xyz"][0] == [0.1] * 3 and thin["xyz"][-1] == [10.0] * 3
 
 
+def test_cameras_carry_the_ground_up_only_when_the_box_stood_on_it(tmp_path: Path) -> None:
+    assert export.ground_up(tmp_path) is None  # no carve at all
+    (tmp_path / "carve").mkdir()
+    rotation = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])  # z row not unit
+    np.savez(tmp_path / "carve" / "volume.npz", box_from_world=rotation, floor_on_ground=np.bool_(False))
+    assert export.ground_up(tmp_path) is None  # a box along given axes: no ground
+    np.savez(tmp_path / "carve" / "volume.npz", box_from_world=rotation, floor_on_ground=np.bool_(True))
+    assert export.ground_up(tmp_path) == [0.0, 1.0, 0.0]
+    doc = export.camera_path(Model({}, {}), [], export.ground_up(tmp_path))
+    assert doc["up"] == [0.0, 1.0, 0.0] and "up" not in export.camera_path(Model({}, {}), [])
+
+
 def test_export_refuses_colours_of_another_mesh(tmp_path: Path, exported: tuple[Path, dict[str, Any]]) -> None:
     root, _report = exported
     for rel in ("surface", "calibration", "frames"):

@@ -15,7 +15,8 @@ Outputs (all in the calibration's world frame, no axis change; see docs/workspac
   Draco reorders the vertices, so the viewer asks the API for a point's contributors), and
   ``mesh/mesh_coarse.glb``, a vertex-clustered level of about ``coarse_faces`` faces the viewer
   shows while the full one downloads;
-- ``viewer/cameras.json``: per registered frame its pose and intrinsics;
+- ``viewer/cameras.json``: per registered frame its pose and intrinsics (and the ground's ``up``
+  when the carve stood its box on the ground);
 - ``viewer/points.json``: the calibration's sparse points and colours.
 """
 
@@ -291,11 +292,25 @@ def coarse_level(mesh: ColouredMesh, max_faces: int) -> ColouredMesh:
 # viewer files
 
 
-def camera_path(model: Model, frames: list[dict[str, Any]]) -> dict[str, Any]:
+def ground_up(root: Path) -> list[float] | None:
+    """The ground's upward normal (3,) in world coordinates when the carving box stood on the
+    ground (``carve/volume.npz``: ``floor_on_ground``, the box's z axis), else ``None``."""
+    path = root / "carve" / "volume.npz"
+    if not path.is_file():
+        return None
+    with np.load(path) as z:
+        if "floor_on_ground" not in z.files or not bool(z["floor_on_ground"]) or "box_from_world" not in z.files:
+            return None
+        up = np.asarray(z["box_from_world"], np.float64)[2]
+    return [round(float(x), 9) for x in up / np.linalg.norm(up)]
+
+
+def camera_path(model: Model, frames: list[dict[str, Any]], up: list[float] | None = None) -> dict[str, Any]:
     """``viewer/cameras.json``: each frame with a camera in the calibration, in frame order:
     ``index``, ``name``, ``file``, ``centre`` (3), ``R`` (3 × 3 cam_from_world, rows: the
     camera's right, down, forward axes in world coordinates), ``t`` (3), ``f``, ``cx``, ``cy``
-    (pixels, OpenCV convention), ``k1``, ``k2``, ``width``, ``height``."""
+    (pixels, OpenCV convention), ``k1``, ``k2``, ``width``, ``height``; and ``up`` (3, world),
+    the ground's normal, when it is known (:func:`ground_up`): the viewer stands the model on it."""
     by_name = {im.name: im for im in model.images.values()}
     out = []
     for frame in sorted(frames, key=lambda f: int(f["index"])):
@@ -321,7 +336,10 @@ def camera_path(model: Model, frames: list[dict[str, Any]]) -> dict[str, Any]:
                 "height": cam.height,
             }
         )
-    return {"convention": "x_cam = R · X_world + t, centre = −Rᵀ t; OpenCV pixels", "frames": out}
+    doc: dict[str, Any] = {"convention": "x_cam = R · X_world + t, centre = −Rᵀ t; OpenCV pixels", "frames": out}
+    if up is not None:
+        doc["up"] = up
+    return doc
 
 
 def sparse_points(model: Model, max_points: int) -> dict[str, Any]:
@@ -406,7 +424,7 @@ def run(root: Path, out: Path, cfg: ExportConfig, progress: ProgressFn) -> dict[
             timings["coarse"] = time.perf_counter() - t
             coarse_faces = len(coarse.faces)
             files.append(COARSE_FILE)
-    cameras = camera_path(model, frames)
+    cameras = camera_path(model, frames, ground_up(root))
     (out / CAMERAS_FILE).write_text(json.dumps(cameras, separators=(",", ":")))
     points = sparse_points(model, cfg.max_points)
     (out / POINTS_FILE).write_text(json.dumps(points, separators=(",", ":")))
@@ -418,6 +436,7 @@ def run(root: Path, out: Path, cfg: ExportConfig, progress: ProgressFn) -> dict[
         "faces": len(mesh.faces),
         "files": sizes,
         "cameras": len(cameras["frames"]),
+        "up_from_ground": "up" in cameras,
         "points": len(points["xyz"]),
         "coarse_faces": coarse_faces,
         "provenance_in_glb": provenance is not None,

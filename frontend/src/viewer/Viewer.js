@@ -106,6 +106,7 @@ export class Viewer {
     this.firstGeometryMs = null;
     this.userMoved = false;
     this.up = null;
+    this._groundUp = null;
     this.framed = false;
     this.bytes = {};
 
@@ -394,6 +395,8 @@ export class Viewer {
     const frames = cameraFrames(json);
     if (!frames.length) return;
     this._cameraFrames = frames;
+    const up = Array.isArray(json?.up) && json.up.length === 3 ? new Vector3(...json.up.map(Number)) : null;
+    this._groundUp = up && Number.isFinite(up.lengthSq()) && up.lengthSq() > 1e-12 ? up.normalize() : null;
     this.emit('layer', { name: 'cameras', count: frames.length, frames });
   }
 
@@ -410,9 +413,11 @@ export class Viewer {
     if (!sphere) return;
     this.framed = true;
 
-    // Up: the mean of the cameras' "up" (−y of each camera, OpenCV convention).
+    // Up: the ground's normal when the carve found the ground, else the mean of the cameras'
+    // "up" (−y of each camera, OpenCV convention), which leans with the path on an open arc.
     const up = new Vector3();
-    for (const f of frames) up.sub(cameraAxes(f).down);
+    if (this._groundUp) up.copy(this._groundUp);
+    else for (const f of frames) up.sub(cameraAxes(f).down);
     if (up.lengthSq() < 1e-8) up.set(0, 1, 0);
     this.up = up.normalize();
 
