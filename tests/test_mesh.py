@@ -132,13 +132,13 @@ def test_open_floor_drops_only_the_cap_on_the_floor() -> None:
     occ[3:9, 3:9, 0:8] = True  # a block standing on the grid's floor
     net = surface_net(occ)
     opened, dropped = mesh.open_floor(net)
-    assert dropped > 0
+    assert dropped > 0 and len(opened.faces) == len(net.faces) - dropped
     topo = topology(opened.faces, len(opened.vertices))
     assert topo["boundary_edges"] > 0 and topo["nonmanifold_edges"] == 0
-    kept_z = opened.vertices[np.unique(opened.faces), 2]
-    gone = np.setdiff1d(np.arange(len(net.faces)), np.flatnonzero(np.isin(net.faces, opened.faces).all(axis=1)))
-    assert np.all(net.vertices[net.faces[gone]][..., 2] < 0)  # only faces under the first layer went
-    assert kept_z.max() > 7  # the top and the sides stay
+    assert np.array_equal(np.unique(opened.faces), np.arange(len(opened.vertices)))  # every vertex used
+    under = opened.cube_min[:, 2] <= -1.0
+    assert not np.all(under[opened.faces], axis=1).any()  # no face left on the floor …
+    assert opened.vertices[:, 2].max() > 7 and under.any()  # … the top and the sides down to it stay
     floating = np.zeros((12, 12, 12), bool)
     floating[3:9, 3:9, 2:8] = True  # not on the floor: nothing to open
     assert mesh.open_floor(surface_net(floating))[1] == 0

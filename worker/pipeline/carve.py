@@ -217,7 +217,10 @@ def carving_grid(cfg: CarveConfig, model: Model, views: Sequence[CarveView]) -> 
             if cfg.box_object_fraction is not None and len(views) >= 2:
                 near = object_points(points, centres, axes, cfg.box_object_fraction)
             if cfg.ground == "auto" and len(views) >= 3:
-                frame = grid_on_ground(cfg, points, near, centres, axes)
+                try:
+                    frame = grid_on_ground(cfg, points, near, views)
+                except ValueError:  # a degenerate box on the ground: the box along the world axes
+                    frame = None
                 if frame is not None:
                     return frame
             lo, hi = box_from_points(near, cfg.box_percentile, cfg.box_margin)
@@ -235,16 +238,17 @@ def grid_on_ground(
     cfg: CarveConfig,
     points: NDArray[np.float64],
     near: NDArray[np.float64],
-    centres: Sequence[NDArray[np.float64]],
-    axes: Sequence[NDArray[np.float64]],
+    views: Sequence[CarveView],
 ) -> BoxFrame | None:
     """The box standing on the ground plane of the sparse ``points`` (N, 3), over the object points
     ``near`` (K, 3) above it, its floor ``cfg.ground_clearance`` voxels over the ground; ``None``
-    when no ground plane is found or no object points stand above it."""
-    target = closest_point_to_axes(centres, axes)
-    scale = float(np.median(np.linalg.norm(np.asarray(centres) - target, axis=1)))
+    when no ground plane is found or no object points stand above it (``ValueError`` for a
+    degenerate box)."""
+    centres = np.array([v.centre for v in views])
+    target = closest_point_to_axes(centres, [v.axis for v in views])
+    scale = float(np.median(np.linalg.norm(centres - target, axis=1)))
     tolerance = cfg.ground_tolerance * scale
-    ground = find_ground(points, centres, axes, tolerance)
+    ground = find_ground(points, centres, [-v.R[1] for v in views], target, tolerance)
     if ground is None:
         return None
     above = near[ground.height(near) > 2.0 * tolerance]
@@ -258,7 +262,12 @@ def grid_on_ground(
     size = float(np.max(hi - lo)) / cfg.resolution
     # … and its floor stays clear of the ground (the colour test cannot carve what rests on it)
     lo[2] = ground.offset + cfg.ground_clearance * size
-    return BoxFrame(grid_for_box(lo, hi, cfg.resolution), rotation, "points on the ground", ground)
+    grid = grid_for_box(lo, hi, cfg.resolution)
+    # grid_for_box centres the grid on the box; keep the floor where it was put (the top moves up)
+    floored = Grid(
+        box_min=np.array([grid.box_min[0], grid.box_min[1], lo[2]]), voxel_size=grid.voxel_size, dims=grid.dims
+    )
+    return BoxFrame(floored, rotation, "points on the ground", ground)
 
 
 # --------------------------------------------------------------------------------------------
@@ -391,6 +400,10 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         "box_max": grid.box_max.tolist(),
         "box_source": frame.source,
         "box_from_world": frame.box_from_world.round(8).tolist(),
+        "box_frame": "box_min/box_max are in the box frame (box = box_from_world · world); "
+        "world_box_min/world_box_max bound the box in world coordinates, as carve.box_min/box_max take them",
+        "world_box_min": (grid.corners() @ frame.box_from_world).min(axis=0).tolist(),
+        "world_box_max": (grid.corners() @ frame.box_from_world).max(axis=0).tolist(),
         "ground": frame.ground.report() if frame.ground is not None else None,
         "views": [v.name for v in views],
         "view_indices": [v.index for v in views],

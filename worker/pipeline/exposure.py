@@ -97,13 +97,15 @@ def fit_log_exposure(
     Each solve eliminates the points from the normal equations (the Schur complement on the
     frames, as in bundle adjustment): with ``B[p, f]`` the weight of point p in frame f, ``W``
     the points' and ``D`` the frames' weight sums, ``(D − Bᵀ W⁻¹ B) e = c − Bᵀ W⁻¹ b`` is an
-    F × F system, solved directly (240 frames: milliseconds, where an iterative sparse solver over
-    frames and points took seconds).
+    F × F system, sparse (frames share points with their neighbours only), solved directly by a
+    sparse LU (240 frames: milliseconds, where an iterative solver over frames and points took
+    seconds).
 
     A direct solve matters: alternating medians (median polish) only pass information one frame
     per sweep along the chain of overlapping tracks and leave a drift that grows along the video.
     """
-    from scipy.sparse import csr_matrix
+    from scipy.sparse import csr_matrix, diags, identity
+    from scipy.sparse.linalg import spsolve
 
     n_points, n_frames = log_c.shape
     p_idx, f_idx = np.nonzero(np.isfinite(log_c))
@@ -122,12 +124,12 @@ def fit_log_exposure(
         c = np.bincount(f_idx, weights=weights * values, minlength=n_frames)
         inv_w = np.where(W > 0, 1.0 / np.maximum(W, 1e-300), 0.0)
         scaled = B.multiply(inv_w[:, None]).tocsr()  # W⁻¹ B
-        S = np.diag(D) - (B.T @ scaled).toarray()
+        S = (diags(D) - B.T @ scaled).tocsc()  # sparse: a video's frames overlap their neighbours only
         rhs = c - scaled.T @ b
-        S_ff = S[np.ix_(free, free)]
-        ridge = 1e-12 * max(float(np.abs(np.diag(S_ff)).max(initial=1.0)), 1.0)
+        S_ff = S[free][:, free]
+        ridge = 1e-12 * max(float(np.abs(S_ff.diagonal()).max(initial=1.0)), 1.0)
         e = np.zeros(n_frames)
-        e[free] = np.linalg.solve(S_ff + ridge * np.eye(int(free.sum())), rhs[free])
+        e[free] = spsolve((S_ff + ridge * identity(int(free.sum()), format="csc")).tocsc(), rhs[free])
         a = inv_w * (b - B @ e)
         resid = e[f_idx] + a[p_idx] - values
         weights = 1.0 / (1.0 + (resid / scale) ** 2)

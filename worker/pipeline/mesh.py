@@ -1,4 +1,4 @@
-"""The ``mesh`` stage: binary occupancy volume → smooth, closed triangle mesh by constrained
+"""The ``mesh`` stage: binary occupancy volume → smooth triangle mesh by constrained
 elastic SurfaceNets (S. Gibson, "Constrained Elastic SurfaceNets: Generating Smooth Surfaces
 from Binary Segmented Data", MICCAI 1998), as in Sainz et al. 2003 §2.3.
 
@@ -24,9 +24,13 @@ Method (all steps vectorised over the whole grid; no Python loop over voxels):
    clustering with quadric-optimal representatives here, Lindstrom, "Out-of-core simplification
    of large polygonal models", SIGGRAPH 2000, serves the colour stage's depth proxy and the
    export's coarse level; it keeps the shape, not always the manifold property.)
+6. Open floor: when the carving box stood on the ground (``floor_on_ground`` in the volume) and
+   ``open_at_ground`` is on (the default), the faces closing the net on the box's floor are
+   dropped (:func:`open_floor`): the mesh is then open there, a manifold with one boundary loop
+   per cut, and ``topology`` reports it (``closed_manifold`` false).
 
 Input: ``carve/volume.npz`` (``occupancy`` (X, Y, Z) uint8, ``world_from_voxel`` (4, 4) float64
-mapping a voxel index (its centre) to world, ``voxel_size``).
+mapping a voxel index (its centre) to world, ``voxel_size``; optional ``floor_on_ground``).
 Output: ``surface/surface.npz``:
 
 | array | shape, type | meaning |
@@ -281,11 +285,18 @@ def open_floor(net: SurfaceNet) -> tuple[SurfaceNet, int]:
     """``net`` without the faces that close it on the grid's floor (z index 0): those whose three
     nodes lie in the cubes between the empty padding layer under the grid and its first layer.
     When the carving box stands on the ground these are the cut through the object's foot, no
-    surface of it (a stele or a column base has no visible underside). Returns the net with its
-    unused nodes kept (so node indices stay valid) and the number of faces dropped."""
+    surface of it (a stele or a column base has no visible underside). Returns the net without
+    the nodes only the cap used, and the number of faces dropped."""
     under = net.cube_min[:, 2] <= -1.0
     cap = np.all(under[net.faces], axis=1)
-    return replace(net, faces=net.faces[~cap]), int(cap.sum())
+    faces = net.faces[~cap]
+    used = np.zeros(len(net.vertices), bool)
+    used[faces.reshape(-1)] = True
+    remap = np.cumsum(used) - 1  # nodes of the cap alone go, so that every vertex is on a face
+    return (
+        replace(net, vertices=net.vertices[used], cube_min=net.cube_min[used], faces=remap[faces].astype(np.int32)),
+        int(cap.sum()),
+    )
 
 
 def triangulate(quads: NDArray[np.int32], vertices: NDArray[np.float64]) -> NDArray[np.int32]:

@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-RANSAC_ITERATIONS = 400
-"""Plane hypotheses tried (three points each)."""
+RANSAC_ITERATIONS = 2000
+"""Plane hypotheses tried (three points each): finds a ground holding 15 % of the points (the
+least accepted) with probability 1 − (1 − 0.15³)^2000 ≈ 0.999."""
 
 
 @dataclass(frozen=True)
@@ -55,10 +56,11 @@ class GroundPlane:
         }
 
 
-def path_up(centres: ArrayLike, axes: ArrayLike) -> NDArray[np.float64] | None:
-    """(3,) unit normal of the plane the camera centres (N, 3) lie in, signed so that the cameras
-    look down along it on average (``axes`` (N, 3) viewing directions); ``None`` when the path
-    does not span a plane (fewer than 3 cameras, or a straight line)."""
+def path_up(centres: ArrayLike, ups: ArrayLike) -> NDArray[np.float64] | None:
+    """(3,) unit normal of the plane the camera centres (N, 3) lie in, signed along the cameras'
+    mean image-up direction (``ups`` (N, 3): each camera's −y axis in world coordinates; the
+    viewing directions would not do: cameras looking up at a tall object's middle flip them);
+    ``None`` when the path does not span a plane (fewer than 3 cameras, or a straight line)."""
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     if len(c) < 3:
         return None
@@ -66,7 +68,7 @@ def path_up(centres: ArrayLike, axes: ArrayLike) -> NDArray[np.float64] | None:
     if s[1] < 0.1 * s[0] or s[2] > 0.5 * s[1]:
         return None
     up = vt[2]
-    if float(np.mean(np.asarray(axes, dtype=np.float64).reshape(-1, 3) @ up)) > 0:
+    if float(np.mean(np.asarray(ups, dtype=np.float64).reshape(-1, 3) @ up)) < 0:
         up = -up
     return np.asarray(up, dtype=np.float64)
 
@@ -81,21 +83,22 @@ def fit_plane(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
 def find_ground(
     points: ArrayLike,
     centres: ArrayLike,
-    axes: ArrayLike,
+    ups: ArrayLike,
+    target: ArrayLike,
     tolerance: float,
     max_tilt_deg: float = 30.0,
     min_share: float = 0.15,
     seed: int = 0,
 ) -> GroundPlane | None:
     """The ground plane of the sparse ``points`` (N, 3) under cameras at ``centres`` (M, 3) with
-    viewing directions ``axes`` (M, 3), or ``None``: the plane within ``max_tilt_deg`` of the path's
-    up direction (:func:`path_up`) with the most points within ``tolerance`` (world units), kept
-    when it holds at least ``min_share`` of the points, every camera lies above it, and it lies
-    below the point the cameras look at."""
+    image-up directions ``ups`` (M, 3), looking at ``target`` (3,), or ``None``: the plane within
+    ``max_tilt_deg`` of the path's up direction (:func:`path_up`) with the most points within
+    ``tolerance`` (world units), kept when it holds at least ``min_share`` of the points, every
+    camera lies above it, and it lies below the point the cameras look at (not a plinth's top)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    up = path_up(c, axes)
+    up = path_up(c, ups)
     if up is None or len(p) < 30:
         return None
     rng = np.random.default_rng(seed)
@@ -121,7 +124,7 @@ def find_ground(
     if normal @ up < 0:
         normal, offset = -normal, -offset
     above = c @ normal - offset
-    if np.any(above <= 0):
+    if np.any(above <= 0) or float(np.asarray(target, dtype=np.float64).reshape(3) @ normal) - offset <= tolerance:
         return None
     tilt = float(np.degrees(np.arccos(np.clip(normal @ up, -1.0, 1.0))))
     return GroundPlane(normal, offset, int(inl.sum()), len(p), tilt)

@@ -2,7 +2,7 @@
 
 A job that imports its cameras (``--cameras``, a COLMAP model or a Middlebury ``*_par.txt``)
 skips self-calibration, but the later stages still want the sparse points: the carving box, the
-free-space carve (:mod:`worker.pipeline.carving.freespace`) and the viewer's point cloud. Each
+ground under the object (:mod:`worker.pipeline.carving.ground`) and the viewer's point cloud. Each
 track is triangulated by the linear (DLT) method (Hartley & Zisserman, *Multiple View Geometry*,
 2nd ed., §12.2) from its observations in the posed frames, with every frame's own intrinsics
 (Middlebury sets carry one K per image), then kept under the same rules as the calibration's
