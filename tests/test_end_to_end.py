@@ -84,8 +84,8 @@ def test_cameras_match_the_truth(job: Path) -> None:
 @pytest.mark.xfail(
     strict=True,
     reason="carving's colour test keeps much of the air around the cube when no silhouette is available "
-    "and the 30 frames span 87° (measured with the box standing on the ground found: 27 % of the 64×62×40 "
-    "box stayed solid, vertices 0.13 m (median) and 0.32 m (80th percentile) off the cube/ground; before the "
+    "and the 30 frames span 87° (measured with the box standing on the ground found: 31 % of the 64×45×41 "
+    "box stayed solid, vertices 0.10 m (median) and 0.26 m (80th percentile) off the cube/ground; before the "
     "ground, with the box over all points: 91 %, median 0.7 m); issue 4 open",
 )
 def test_mesh_lies_on_the_cube(job: Path) -> None:
