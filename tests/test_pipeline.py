@@ -106,6 +106,31 @@ def test_failed_stage_keeps_previous_outputs(tmp_path: Path, small_video: Path) 
     assert not ws.staging_dir("ingest").exists()
 
 
+def test_a_frame_that_cannot_be_written_fails_the_stage_cleanly(
+    tmp_path: Path, small_video: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The PNG writes run in a thread pool: a write that fails (a full disk) surfaces as the
+    stage's error, and the earlier frames stay as they were."""
+    import cv2
+
+    import worker.pipeline.ingest as ingest
+
+    ws = Workspace(tmp_path / "job")
+    import_source(small_video, ws.input_dir)
+    run_stage(ws.root, "ingest")
+    before = sorted(p.name for p in ws.frames_dir.iterdir())
+    real = cv2.imwrite
+
+    def failing(path: str, image: np.ndarray, params: list[int]) -> bool:
+        return False if path.endswith("frame_00003.png") else bool(real(path, image, params))
+
+    monkeypatch.setattr(ingest.cv2, "imwrite", failing)
+    with pytest.raises(StageError, match=r"could not write frame_00003\.png"):
+        run_stage(ws.root, "ingest", JobOptions(ingest=IngestConfig(stride=1, max_frames=20)))
+    assert sorted(p.name for p in ws.frames_dir.iterdir()) == before
+    assert not ws.staging_dir("ingest").exists()
+
+
 def test_truncated_video_fails_clearly(tmp_path: Path) -> None:
     video = make_textured_video(tmp_path / "v.mp4", frames=10)
     ws = Workspace(tmp_path / "job")
