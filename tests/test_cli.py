@@ -31,28 +31,12 @@ def test_stages_lists_the_registry() -> None:
 
 def test_run_then_stage_then_rerun_skips(tmp_path: Path, small_video: Path) -> None:
     ws = Workspace(tmp_path / "job")
-    out = apadana(
-        "run",
-        str(small_video),
-        "--out",
-        str(ws.root),
-        "--until",
-        "track",
-        "--options",
-        json.dumps({"track": {"max_features": 120}}),
-    )
+    args = ("run", str(small_video), "--out", str(ws.root), "--until", "track")
+    options = ("--options", json.dumps({"track": {"max_features": 120}}))
+    out = apadana(*args, *options)
     assert out.returncode == 0, out.stderr
     assert read_json(ws.report_path("track"))["config"]["max_features"] == 120
-    again = apadana(
-        "run",
-        str(small_video),
-        "--out",
-        str(ws.root),
-        "--until",
-        "track",
-        "--options",
-        json.dumps({"track": {"max_features": 120}}),
-    )
+    again = apadana(*args, *options)
     assert again.returncode == 0 and again.stderr.count("skipped") == 2, again.stderr
     one = apadana("stage", "track", str(ws.root))
     assert one.returncode == 0, one.stderr

@@ -204,41 +204,27 @@ def stele_cases(stele: Path, work: Path) -> dict[str, Any]:
     bbox = read_json(stele / "gt" / "bbox.json")
     lo, hi = np.array(bbox["min"]), np.array(bbox["max"])
     pad = 0.1 * (hi - lo)
-    dense_floor = 0.004  # just above the ground: the carved solid is closed there, the truth is open
-    box = ([*(lo - pad)[:2].tolist(), dense_floor], (hi + pad).tolist())
+    floor_z = 0.004  # just above the ground: the carved solid is closed there, the truth is open
+    box = ([*(lo - pad)[:2].tolist(), floor_z], (hi + pad).tolist())
     root = work / "workspace"
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"box": box}
     t0 = time.perf_counter()
     out["pipeline"] = pipeline_workspace(root, stele, box)
     out["pipeline"]["until_carve_s"] = round(time.perf_counter() - t0, 2)
     gt_v, gt_f, _ = load_ply(stele / "gt" / "mesh.ply")
     volume = root / "carve" / "volume.npz"
-    floor_z = dense_floor + 0.01
     if volume.is_file():
-        carve_report = read_json(root / "reports" / "carve.json")
-        figures = carve_report.get("figures", carve_report)
-        out["box"] = {
-            k: figures.get(k) for k in ("box_source", "box_min", "box_max", "box_from_world", "ground", "grid")
-        }
-        if figures.get("ground"):
-            # the floor's height above the ground found (whose normal is the truth's z within 0.1°):
-            # the truth below it cannot be carved, and is left out of both surfaces' samples
-            floor_z = float(figures["box_min"][2]) - float(figures["ground"]["offset"])
         folder = case_folder(work, "carved", root)
         (folder / "carve").symlink_to(root / "carve")
         try:
-            out["carved"] = last_stages(folder, stele, floor_z)
+            out["carved"] = last_stages(folder, stele, floor_z + 0.01)
         except StageError as e:
             out["carved"] = {"error": str(e)}
         print(json.dumps({"carved": out["carved"].get("geometry", out["carved"])}, default=str)[:2000])
-    out["floor_z"] = floor_z
-    for name, like, res, fz in (
-        ("gt_volume", volume if volume.is_file() else None, 200, floor_z),
-        ("gt_volume_dense", None, 360, dense_floor + 0.01),
-    ):
+    for name, like, res in (("gt_volume", volume if volume.is_file() else None, 200), ("gt_volume_dense", None, 360)):
         folder = case_folder(work, name, root)
         gt_volume(folder, (gt_v, gt_f), like, box, res)
-        out[name] = last_stages(folder, stele, fz, exposure_off=name == "gt_volume")
+        out[name] = last_stages(folder, stele, floor_z + 0.01, exposure_off=name == "gt_volume")
         print(json.dumps({name: out[name]["geometry"]}, default=str)[:2000])
     return out
 

@@ -7,7 +7,7 @@
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
-import { errorLine, launch, makeReporter, parseArgs, screenshot, tid, watchPage } from './lib.mjs';
+import { errorLine, launchWatched, makeReporter, parseArgs, screenshot, tid } from './lib.mjs';
 
 const rep = makeReporter('e2e/bench.mjs');
 const { result } = rep;
@@ -80,14 +80,9 @@ async function main() {
     process.stderr.write('usage: node e2e/bench.mjs --base-url URL --job ID [--repeats 5] [--out ../bench/viewer.json] [--screenshot PNG]\n');
     return rep.finish(2, named.help ? null : '--base-url and --job are required');
   }
-  let browser;
-  try {
-    browser = await launch();
-  } catch (err) {
-    return rep.finish(3, errorLine(err));
-  }
+  const browser = await launchWatched(rep);
+  if (!browser) return 3;
   const { page, context } = browser;
-  watchPage(page, rep);
   let code = 1;
   let message = null;
   try {

@@ -84,6 +84,20 @@ export async function launch({ viewport = { width: 1280, height: 860 } } = {}) {
   };
 }
 
+/** Launch Chromium and watch its page into the reporter `rep` (`watch`: watchPage's options)
+ * → the browser, or null once `rep` has finished with exit code 3 (no browser). */
+export async function launchWatched(rep, watch = {}) {
+  let browser;
+  try {
+    browser = await launch();
+  } catch (err) {
+    rep.finish(3, errorLine(err));
+    return null;
+  }
+  watchPage(browser.page, rep, watch);
+  return browser;
+}
+
 /** Record console errors, page errors and failed /api/ requests into the reporter. */
 export function watchPage(page, rep, { ignore = /\/events$/ } = {}) {
   page.on('console', (m) => m.type() === 'error' && rep.consoleErrors.push(m.text()));

@@ -10,7 +10,7 @@
 // Exit codes: 0 ok, 1 test failed, 2 bad usage, 3 browser could not start.
 import fs from 'node:fs';
 import path from 'node:path';
-import { errorLine, launch, makeReporter, parseArgs, screenshot, tid, watchPage } from './lib.mjs';
+import { errorLine, launchWatched, makeReporter, parseArgs, screenshot, tid } from './lib.mjs';
 
 const rep = makeReporter('e2e/upload.mjs');
 const { result } = rep;
@@ -55,14 +55,10 @@ async function main() {
   if (!fs.existsSync(video)) return rep.finish(2, `video not found: ${video}`);
   Object.assign(result, { base_url: baseUrl, video, until });
   const size = fs.statSync(video).size;
-  let browser;
-  try {
-    browser = await launch();
-  } catch (err) {
-    return rep.finish(3, errorLine(err));
-  }
+  // aborted chunks at the reload are expected
+  const browser = await launchWatched(rep, { ignore: /\/events$|\/api\/v1\/uploads\// });
+  if (!browser) return 3;
   const { page } = browser;
-  watchPage(page, rep, { ignore: /\/events$|\/api\/v1\/uploads\// }); // aborted chunks at the reload are expected
   const t0 = Date.now();
   const deadline = t0 + timeoutMs;
   const left = () => Math.max(1000, deadline - Date.now());

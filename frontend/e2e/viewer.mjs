@@ -7,7 +7,7 @@
 //
 //   node e2e/viewer.mjs --base-url URL --job ID [--screenshot PATH] [--job-shot PATH] [--jobs-shot PATH] [--timeout-ms 60000] [--distance 2.5]
 import fs from 'node:fs';
-import { errorLine, launch, makeReporter, parseArgs, screenshot, tid, watchPage } from './lib.mjs';
+import { errorLine, launchWatched, makeReporter, parseArgs, screenshot, tid } from './lib.mjs';
 
 const rep = makeReporter('e2e/viewer.mjs');
 const { result } = rep;
@@ -102,14 +102,9 @@ async function main() {
   const timeoutMs = Number(named['timeout-ms'] ?? 60000);
   const distance = Number(named.distance ?? 2.5);
   Object.assign(result, { base_url: baseUrl, job_id: jobId });
-  let browser;
-  try {
-    browser = await launch();
-  } catch (err) {
-    return rep.finish(3, errorLine(err));
-  }
+  const browser = await launchWatched(rep);
+  if (!browser) return 3;
   const { page } = browser;
-  watchPage(page, rep);
   let code = 1;
   let message = null;
   try {

@@ -390,6 +390,7 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         views=np.array([v.index for v in views], dtype=np.int64),
     )
     solid = int(occupancy.sum())
+    world_corners = grid.corners() @ frame.box_from_world  # (8, 3): the box's corners, world
     return {
         "device": device,
         "backend": cfg.backend,
@@ -402,8 +403,8 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         "box_from_world": frame.box_from_world.round(8).tolist(),
         "box_frame": "box_min/box_max are in the box frame (box = box_from_world · world); "
         "world_box_min/world_box_max bound the box in world coordinates, as carve.box_min/box_max take them",
-        "world_box_min": (grid.corners() @ frame.box_from_world).min(axis=0).tolist(),
-        "world_box_max": (grid.corners() @ frame.box_from_world).max(axis=0).tolist(),
+        "world_box_min": world_corners.min(axis=0).tolist(),
+        "world_box_max": world_corners.max(axis=0).tolist(),
         "ground": frame.ground.report() if frame.ground is not None else None,
         "views": [v.name for v in views],
         "view_indices": [v.index for v in views],

@@ -18,6 +18,48 @@ ColourFn = Callable[[int], NDArray[np.uint8]]
 """(H, W, 3) uint8 RGB image of a frame index."""
 
 
+def active_observations(table: TrackTable, recon: Reconstruction) -> NDArray[np.bool_]:
+    """(M,) the observations a model keeps: active in ``recon`` (registered frame, a point, not
+    rejected) and of a track with two or more such."""
+    active = np.zeros(table.n_obs, bool)
+    active[recon.active_obs(table)] = True
+    counts = np.bincount(table.track[active], minlength=table.n_tracks)
+    return np.asarray(active & (counts[table.track] >= 2), dtype=bool)
+
+
+def track_points(
+    table: TrackTable,
+    recon: Reconstruction,
+    active: NDArray[np.bool_],
+    kp_index: NDArray[np.int64],
+    image_id: NDArray[np.int64],
+    err: NDArray[np.float64],
+    rgb: NDArray[np.int64] | None = None,
+) -> dict[int, Point3D]:
+    """One point per track with ``active`` (M,) observations (``point3D_id`` = track id + 1): its
+    track rows are ``(image_id[frame], kp_index[obs])`` ((n_frames,) and (M,) int64), its error
+    the mean of ``err`` (M,) over them, its colour ``rgb[track]`` ((n_tracks, 3); black without)."""
+    obs = np.flatnonzero(active)
+    obs = obs[np.argsort(table.track[obs], kind="stable")]
+    tracks = table.track[obs]
+    points: dict[int, Point3D] = {}
+    if len(obs) == 0:
+        return points
+    starts = np.flatnonzero(np.r_[True, tracks[1:] != tracks[:-1]])
+    for s, e in zip(starts, [*starts[1:], len(tracks)], strict=True):
+        t = int(tracks[s])
+        rows = np.stack([image_id[table.frame[obs[s:e]]], kp_index[obs[s:e]]], axis=1)
+        colour = (0, 0, 0) if rgb is None else (int(rgb[t, 0]), int(rgb[t, 1]), int(rgb[t, 2]))
+        points[t + 1] = Point3D(
+            point3d_id=t + 1,
+            xyz=recon.points[t].copy(),
+            rgb=colour,
+            error=float(err[obs[s:e]].mean()),
+            track=rows.astype(np.int64),
+        )
+    return points
+
+
 def to_model(
     table: TrackTable,
     recon: Reconstruction,
@@ -30,10 +72,7 @@ def to_model(
     """The model of ``recon`` (see the module docstring). A point's colour is sampled (nearest
     pixel) in the first of ``colour_frames`` that observes it, when ``colour`` is given."""
     camera = CameraModel(camera_id=1, width=width, height=height, params=recon.params.copy())
-    active = np.zeros(table.n_obs, bool)
-    active[recon.active_obs(table)] = True
-    counts = np.bincount(table.track[active], minlength=table.n_tracks)
-    active &= counts[table.track] >= 2
+    active = active_observations(table, recon)
     kp_index = np.full(table.n_obs, -1, np.int64)
     images: dict[int, ImagePose] = {}
     for f in np.flatnonzero(recon.registered).tolist():
@@ -50,7 +89,8 @@ def to_model(
             point3d_ids=pid.astype(np.int64),
         )
     obs = np.flatnonzero(active)
-    err = recon.errors(table, obs)
+    err = np.zeros(table.n_obs)
+    err[obs] = recon.errors(table, obs)
     tracks = table.track[obs]
     rgb = np.zeros((table.n_tracks, 3), np.int64)
     if colour is not None:
@@ -64,18 +104,5 @@ def to_model(
             y = np.clip(np.rint(table.xy[sel, 1]).astype(int), 0, img.shape[0] - 1)
             rgb[table.track[sel]] = img[y, x]
             done[table.track[sel]] = True
-    order = np.argsort(tracks, kind="stable")
-    obs, err, tracks = obs[order], err[order], tracks[order]
-    starts = np.searchsorted(tracks, np.unique(tracks))
-    points: dict[int, Point3D] = {}
-    for s, e in zip(starts, [*starts[1:], len(tracks)], strict=True):
-        t = int(tracks[s])
-        rows = np.stack([table.frame[obs[s:e]] + 1, kp_index[obs[s:e]]], axis=1)
-        points[t + 1] = Point3D(
-            point3d_id=t + 1,
-            xyz=recon.points[t].copy(),
-            rgb=(int(rgb[t, 0]), int(rgb[t, 1]), int(rgb[t, 2])),
-            error=float(err[s:e].mean()),
-            track=rows.astype(np.int64),
-        )
+    points = track_points(table, recon, active, kp_index, np.arange(table.n_frames, dtype=np.int64) + 1, err, rgb)
     return Model(cameras={1: camera}, images=images, points=points)

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.colmap_io import CameraModel, ImagePose, Model, Point3D
+from worker.pipeline.colmap_io import CameraModel, ImagePose, Model
+from worker.pipeline.sfm.export import active_observations, track_points
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.tracks import TrackTable
 from worker.pipeline.sfm.triangulate import triangulate_tracks
@@ -81,12 +82,10 @@ def with_points(model: Model, table: TrackTable, recon: Reconstruction, frame_of
     """``model`` with the points of ``recon`` (tracks of ``table``) and its images' keypoints set
     to every observation of their frame (``frame_of``: image id → frame index); a point's error is
     the mean reprojection error (px) of its kept observations under the images' own cameras."""
-    active = np.zeros(table.n_obs, bool)
-    active[recon.active_obs(table)] = True
-    counts = np.bincount(table.track[active], minlength=table.n_tracks)
-    active &= counts[table.track] >= 2
+    active = active_observations(table, recon)
     kp_index = np.full(table.n_obs, -1, np.int64)
-    image_of_frame = {f: i for i, f in frame_of.items()}
+    image_of_frame = np.full(table.n_frames, -1, np.int64)
+    image_of_frame[list(frame_of.values())] = list(frame_of.keys())
     err = np.zeros(table.n_obs)
     images: dict[int, ImagePose] = {}
     for image_id, image in model.images.items():
@@ -111,17 +110,5 @@ def with_points(model: Model, table: TrackTable, recon: Reconstruction, frame_of
             xy=table.xy[obs],
             point3d_ids=pid.astype(np.int64),
         )
-    obs = np.flatnonzero(active)
-    order = np.argsort(table.track[obs], kind="stable")
-    obs = obs[order]
-    tracks = table.track[obs]
-    points: dict[int, Point3D] = {}
-    if len(obs):
-        starts = np.flatnonzero(np.r_[True, tracks[1:] != tracks[:-1]])
-        for s, e in zip(starts, [*starts[1:], len(tracks)], strict=True):
-            t = int(tracks[s])
-            rows = np.stack([[image_of_frame[int(f)] for f in table.frame[obs[s:e]]], kp_index[obs[s:e]]], axis=1)
-            points[t + 1] = Point3D(
-                point3d_id=t + 1, xyz=recon.points[t].copy(), error=float(err[obs[s:e]].mean()), track=rows
-            )
+    points = track_points(table, recon, active, kp_index, image_of_frame, err)
     return Model(cameras=model.cameras, images=images, points=points, notes=model.notes)
