@@ -45,17 +45,30 @@ def adjust(
     max_nfev: int = 50,
     k_bound: float = 0.5,
     ftol: float = 1e-8,
+    points_of: Iterable[int] | None = None,
 ) -> AdjustSummary:
     """Jointly refine the poses of the registered ``frames`` (all when ``None``), the points they see
     (two observations or more among them) and the intrinsics named in ``refine`` (``"f"``, ``"pp"``,
     ``"k1"``, ``"k2"``), in place, with a Huber loss of scale ``loss_scale_px``. Poses of
     ``fixed_frames`` are held (the gauge; with a single held frame the solver also holds the
-    scale). Stops after ``max_nfev`` tried steps or when a step gains less than ``ftol`` of the cost."""
+    scale). Stops after ``max_nfev`` tried steps or when a step gains less than ``ftol`` of the cost.
+
+    ``points_of``: adjust only the points that these frames (the moving ones) see, with all their
+    observations in ``frames``; a point seen by held frames alone is coupled to nothing that moves
+    (a local bundle adjustment, as in Mouragnon et al., CVPR 2006), so leaving it out changes the
+    moving poses only through the shared damping and stopping test."""
     sel = None if frames is None else np.fromiter(frames, dtype=np.int64)
     obs = recon.active_obs(table, sel)
     tracks = table.track[obs]
     counts = np.bincount(tracks, minlength=len(recon.has_point))
-    obs = obs[counts[tracks] >= 2]
+    keep = counts[tracks] >= 2
+    if points_of is not None:
+        moving = np.zeros(table.n_frames, bool)
+        moving[np.fromiter(points_of, dtype=np.int64)] = True
+        seen = np.zeros(len(recon.has_point), bool)
+        seen[tracks[moving[table.frame[obs]]]] = True
+        keep &= seen[tracks]
+    obs = obs[keep]
     if len(obs) == 0:
         return AdjustSummary(0, 0, 0, 0.0, 0.0, 0.0)
     cam_frames, obs_cam = np.unique(table.frame[obs], return_inverse=True)

@@ -25,10 +25,16 @@ Hartley & Zisserman, *Multiple View Geometry*, 2nd ed., appendix A6):
   Cholesky. Robust losses enter as iteratively reweighted least squares (weights ``ρ'``, Triggs
   et al. §3), which keeps the gradient exact. k1, k2 are box-constrained to ``|k| ≤ k_bounds`` by
   projection with an active set (a bound parameter whose descent direction points outward is held
-  for that step).
-
-No Python loop runs over observations, points or cameras: every per-observation quantity is a NumPy
-array and every sum over cameras or points a sparse product.
+  for that step). Trial points are evaluated without the Jacobian (it is formed once a step is
+  accepted). Where the damping is already small and an accepted step gained much more than the
+  model predicted (the IRLS model overstates Huber's curvature along the residuals of outliers),
+  the step is extended by doubling while the cost keeps falling (:func:`_expand`: templeRing's
+  first global round 83 → 36 steps, to a lower cost).
+* **Speed.** No Python loop runs over observations or points: every per-observation quantity is a
+  NumPy array and every sum over points a sparse product. The camera blocks of ``JᵀJ`` are one
+  BLAS product per camera over its (camera-sorted) Jacobian rows, the 3 × 3 point blocks and their
+  Cholesky inverses closed-form element-wise expressions (batched ``matmul``/LAPACK spend most of
+  their time per tiny block); the Schur complement is accumulated by :class:`_SchurChunks`.
 """
 
 from __future__ import annotations
@@ -62,6 +68,15 @@ _BAND_SLACK = 1.5
 """A Schur chunk whose camera rows span at most this many times their count is updated as one
 contiguous block (zero rows included) instead of by scattered indexing."""
 _TRACE = False
+_EXPAND_RATIO = 1.5
+"""An accepted step whose cost decrease exceeds this multiple of the model's prediction is
+extended along its direction (:func:`_expand`)."""
+_EXPAND_MAX = 8.0
+"""Longest extension tried, as a multiple of the step."""
+_EXPAND_LAMBDA = 1e-8
+"""... and only once the damping λ has fallen to this (the Gauss–Newton regime of a long run:
+from λ = 1e-3, at most 3× smaller a step, the ≤ 8-step local adjustments never get there and
+take the steps they took before)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +209,8 @@ class BundleOptions:
     k_bounds: float = 0.5
     """Bound on |k1| and |k2| (a start outside the bounds is clipped onto them)."""
     max_nfev: int = 50
-    """Most cost evaluations (tried steps, accepted or not)."""
+    """Most cost evaluations (tried steps, accepted or not; the extensions of an accepted step,
+    residual evaluations of their own, are not counted)."""
     ftol: float = 1e-8
     """Stop when an accepted step lowers the cost by less than ``ftol`` × cost."""
 
@@ -432,16 +448,15 @@ class BundleLayout:
         self.valid_pad = (np.arange(6) < ncol[:, None]).reshape(-1)
         """(6 C,) which of the six (r, centre) slots of each camera are parameters, in ``x`` order."""
 
-        # sparse structures: the camera-side Jacobian (rows 2i, 2i+1 = observation i) ...
-        colidx = np.concatenate([np.broadcast_to(np.arange(k), (n_obs, k)), self.col0[cam, None] + np.arange(6)], 1)
-        valid = np.concatenate([np.ones((n_obs, k), bool), np.arange(6) < ncol[cam, None]], axis=1)
-        self._valid_rows = np.broadcast_to(valid[:, None, :], (n_obs, 2, k + 6))
-        self._a_indices = np.repeat(colidx[:, None, :], 2, axis=1)[self._valid_rows]
-        self._a_indptr = np.concatenate([[0], np.cumsum(np.repeat(valid.sum(axis=1), 2))])
-        # ... sums over the observations of each camera and of each point ...
+        # sums over the observations of each camera and of each point ...
         self.cam_sum = sp.csr_matrix((np.ones(n_obs), (cam, np.arange(n_obs))), shape=(n_cams, n_obs))
         self.pt_sum = sp.csr_matrix((np.ones(n_obs), (pt, np.arange(n_obs))), shape=(n_pts, n_obs))
         self.point_observed = np.bincount(pt, minlength=n_pts) > 0
+        self._by_cam = np.argsort(cam, kind="stable")
+        """(M,) the observations sorted by camera."""
+        edges = 2 * np.searchsorted(cam[self._by_cam], np.arange(n_cams + 1))
+        self._cam_spans = [(c, int(edges[c]), int(edges[c + 1])) for c in np.flatnonzero(np.diff(edges) > 0).tolist()]
+        """(camera, first row, end row) of each observed camera in the camera-sorted (2 M) Jacobian rows."""
         self.schur = _SchurChunks(cam, pt, ncol, self.col0 - k)
         # the per-camera 6 × 6 diagonal blocks of U inside the reduced system
         blk = (np.arange(6)[:, None] < ncol[:, None, None]) & (np.arange(6) < ncol[:, None, None])
@@ -527,13 +542,31 @@ class BundleLayout:
         """(2 M, n_params) scipy.sparse CSR Jacobian of :meth:`residuals` at ``x`` (analytic)."""
         lin = self.linearise(x)
         Ja = np.concatenate([lin.Jk, lin.Jc], axis=2)
-        cams = sp.csr_matrix(
-            (Ja[self._valid_rows], self._a_indices, self._a_indptr), shape=(2 * self.n_obs, self.n_camera_side)
+        k, n_obs = self.k, self.n_obs
+        # the camera-side block, rows 2i, 2i+1 = observation i (built here only: the solver needs none)
+        colidx = np.concatenate(
+            [np.broadcast_to(np.arange(k), (n_obs, k)), self.col0[self.cam, None] + np.arange(6)], 1
         )
+        valid = np.concatenate([np.ones((n_obs, k), bool), np.arange(6) < self.ncol[self.cam, None]], axis=1)
+        rows = np.broadcast_to(valid[:, None, :], (n_obs, 2, k + 6))
+        indices = np.repeat(colidx[:, None, :], 2, axis=1)[rows]
+        indptr = np.concatenate([[0], np.cumsum(np.repeat(valid.sum(axis=1), 2))])
+        cams = sp.csr_matrix((Ja[rows], indices, indptr), shape=(2 * n_obs, self.n_camera_side))
         indices = np.repeat(3 * self.pt[:, None] + np.arange(3), 2, axis=0).reshape(-1)
         indptr = np.arange(0, 6 * self.n_obs + 1, 3)
         points = sp.csr_matrix((lin.Jp.reshape(-1), indices, indptr), shape=(2 * self.n_obs, 3 * self.n_points))
         return sp.hstack([cams, points], format="csr")
+
+    def camera_gram(self, J: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(C, n, n) ``Σ_m J_mᵀ J_m`` over each camera's observations of per-observation (M, 2, n)
+        blocks ``J``: the rows sorted by camera once, then one BLAS product per observed camera."""
+        n = J.shape[2]
+        rows = J[self._by_cam].reshape(-1, n)
+        out = np.zeros((self.n_cams, n, n))
+        for c, lo, hi in self._cam_spans:
+            seg = rows[lo:hi]
+            out[c] = seg.T @ seg
+        return out
 
     def per_camera(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
         """(C, …) sums of per-observation (M, …) ``values`` over each camera's observations."""
@@ -565,15 +598,13 @@ class _NormalEquations:
         self.g_a = np.concatenate([np.einsum("mak,ma->k", lin.Jk, re), g_c.reshape(-1)[lay.valid_pad]])
         self.g_p = lay.per_point(np.einsum("mai,ma->mi", lin.Jp, re))
         k = lay.k
-        J = np.concatenate([Jk, Jc, Jp], axis=2)  # (M, 2, k + 9)
-        G = _gram(J, J)  # (M, k + 9, k + 9): every block of JᵀJ in one batched product
-        c, p = slice(k, k + 6), slice(k + 6, k + 9)
-        self.U_cc = lay.per_camera(G[:, c, c])  # (C, 6, 6)
-        self.U_kc = lay.per_camera(G[:, :k, c])  # (C, k, 6)
-        self.U_kk = G[:, :k, :k].sum(axis=0)
-        self.V = lay.per_point(G[:, p, p])  # (P, 3, 3)
-        self.Wc = np.ascontiguousarray(G[:, c, p])  # (M, 6, 3)
-        self.Wk = lay.per_point(G[:, :k, p])  # (P, k, 3)
+        U = lay.camera_gram(np.concatenate([Jk, Jc], axis=2))  # (C, k + 6, k + 6)
+        self.U_cc = np.ascontiguousarray(U[:, k:, k:])  # (C, 6, 6)
+        self.U_kc = U[:, :k, k:]  # (C, k, 6)
+        self.U_kk = U[:, :k, :k].sum(axis=0)
+        self.V = lay.per_point(_gram3(Jp))  # (P, 3, 3)
+        self.Wc = _gram(Jc, Jp)  # (M, 6, 3)
+        self.Wk = lay.per_point(_gram(Jk, Jp))  # (P, k, 3)
         d_a = np.concatenate([np.diag(self.U_kk), np.einsum("cii->ci", self.U_cc).reshape(-1)[lay.valid_pad]])
         self.D_a = np.maximum(d_a, 1e-12 * max(float(d_a.max(initial=0.0)), 1e-300))
         d_p = np.einsum("pii->pi", self.V)
@@ -594,11 +625,10 @@ class _NormalEquations:
         Vd = self.V.copy()
         Vd[~lay.point_observed] = 0.0
         Vd[:, [0, 1, 2], [0, 1, 2]] += (lam + (~lay.point_observed)[:, None]) * self.D_p
-        try:
-            Linv = np.linalg.inv(np.linalg.cholesky(Vd))  # V = L Lᵀ, V⁻¹ = L⁻ᵀ L⁻¹
-        except np.linalg.LinAlgError:
+        inverse = _cholesky3_inverse(Vd)  # V = L Lᵀ, V⁻¹ = L⁻ᵀ L⁻¹
+        if inverse is None:
             return None
-        Vinv = _gram(Linv, Linv)
+        Linv, Vinv = inverse
         S = np.empty((n, n))
         S[k:, k:] = -lay.schur.accumulate(self.Wc @ Linv[lay.pt].transpose(0, 2, 1))
         S.flat[lay._u_flat] += self.U_cc.reshape(-1)[lay._u_sel]
@@ -644,10 +674,93 @@ class _NormalEquations:
         return -g - 0.5 * float(np.sum(Jd * Jd))
 
 
+def _cholesky3_inverse(V: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """``L⁻¹`` (lower triangular) and ``V⁻¹ = L⁻ᵀ L⁻¹`` of (P, 3, 3) symmetric positive definite
+    blocks ``V = L Lᵀ`` (Cholesky), both (P, 3, 3) float64, in closed form (element-wise over the
+    blocks: several times faster than batched LAPACK for 3 × 3); None when a pivot is not positive."""
+    a00, a01, a02 = V[:, 0, 0], V[:, 0, 1], V[:, 0, 2]
+    a11, a12, a22 = V[:, 1, 1], V[:, 1, 2], V[:, 2, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if not np.all(a00 > 0):
+            return None
+        m00 = 1.0 / np.sqrt(a00)
+        l10, l20 = a01 * m00, a02 * m00
+        d1 = a11 - l10 * l10
+        if not np.all(d1 > 0):
+            return None
+        m11 = 1.0 / np.sqrt(d1)
+        l21 = (a12 - l20 * l10) * m11
+        d2 = a22 - l20 * l20 - l21 * l21
+        if not np.all(d2 > 0):
+            return None
+    m22 = 1.0 / np.sqrt(d2)
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = -(l20 * m00 + l21 * m10) * m22
+    Linv = np.zeros_like(V)
+    Linv[:, 0, 0], Linv[:, 1, 0], Linv[:, 1, 1] = m00, m10, m11
+    Linv[:, 2, 0], Linv[:, 2, 1], Linv[:, 2, 2] = m20, m21, m22
+    Vinv = np.empty_like(V)
+    Vinv[:, 0, 0] = m00 * m00 + m10 * m10 + m20 * m20
+    Vinv[:, 0, 1] = Vinv[:, 1, 0] = m10 * m11 + m20 * m21
+    Vinv[:, 0, 2] = Vinv[:, 2, 0] = m20 * m22
+    Vinv[:, 1, 1] = m11 * m11 + m21 * m21
+    Vinv[:, 1, 2] = Vinv[:, 2, 1] = m21 * m22
+    Vinv[:, 2, 2] = m22 * m22
+    return Linv, Vinv
+
+
+def _gram3(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3, 3) products ``aᵀ a`` of (N, 2, 3) blocks, element by element (the six distinct
+    entries; a batched matmul spends most of its time per 3 × 3 block)."""
+    r0, r1 = a[:, 0, :], a[:, 1, :]
+    out = np.empty((len(a), 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            out[:, i, j] = r0[:, i] * r0[:, j] + r1[:, i] * r1[:, j]
+            if j != i:
+                out[:, j, i] = out[:, i, j]
+    return out
+
+
 def _gram(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """(N, i, j) stacked products ``aᵀ b`` of (N, r, i) and (N, r, j) blocks (``einsum("nri,nrj->nij")``
     as a batched matmul, several times faster for these small blocks)."""
     return np.matmul(a.transpose(0, 2, 1), b)
+
+
+def _expand(
+    lay: BundleLayout,
+    x: NDArray[np.float64],
+    step: NDArray[np.float64],
+    at_step: tuple[_Linearisation, _Robust],
+    loss: str,
+    sigma2: float,
+    bounded: NDArray[np.intp],
+) -> tuple[NDArray[np.float64], _Linearisation, _Robust]:
+    """The best of ``x + m · step`` for m = 1, 2, 4, … :data:`_EXPAND_MAX` (stopping at the first
+    that does not lower the cost or puts more observations behind their camera), with its residuals
+    (no Jacobian) and robust cost; ``at_step``: those of m = 1.
+
+    The expansion phase of a line search (Nocedal & Wright, *Numerical Optimization*, 2nd ed.,
+    §3.5) along an accepted step that gained much more than the Gauss–Newton model predicted: the
+    IRLS model ``Σ ρ' JᵀJ`` overstates the curvature of Huber's cost along the residuals in its
+    linear part, so near the optimum of a start with outliers the steps come out too short by a
+    near-constant factor (templeRing's merged key-frames, 3 px Huber: 70 steps in a row gained
+    twice the predicted decrease, 1e-5 of the cost each). The trials cost one residual
+    evaluation each, not a linearisation."""
+    best_x, (best_lin, best_rob) = x + step, at_step
+    mult = 2.0
+    while mult <= _EXPAND_MAX:
+        trial = x + mult * step
+        trial[bounded] = np.clip(trial[bounded], -lay.k_bounds, lay.k_bounds)
+        lin = lay.linearise(trial, jac=False)
+        rob = _robust(loss, lin.e, sigma2)
+        if lin.behind > best_lin.behind or not rob.cost < best_rob.cost:
+            break
+        best_x, best_lin, best_rob = trial, lin, rob
+        mult *= 2.0
+    return best_x, best_lin, best_rob
 
 
 def _rmse(e: NDArray[np.float64]) -> float:
@@ -679,6 +792,8 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
         if _rmse(lin.e) < _ZERO_RMSE_PX:
             success, message = True, "zero residual"
             break
+        if len(lin.Jc) != lay.n_obs:  # trial points are evaluated without the Jacobian
+            lin = lay.linearise(x)
         normal = _NormalEquations(lay, lin, rob)
         active = np.ones(lay.n_camera_side, dtype=bool)
         g = normal.g_a
@@ -697,7 +812,7 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
             x_new[bounded] = np.clip(x_new[bounded], -lay.k_bounds, lay.k_bounds)
             step = x_new - x
             small = float(np.linalg.norm(step)) <= _XTOL * (_XTOL + float(np.linalg.norm(x)))
-            lin_new = lay.linearise(x_new)
+            lin_new = lay.linearise(x_new, jac=False)
             nfev += 1
             rob_new = _robust(opts.loss, lin_new.e, sigma2)
             cost_new = rob_new.cost
@@ -707,6 +822,9 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
             ratio = (rob.cost - cost_new) / predicted if predicted > 0 else -1.0
             if _TRACE:
                 print(f"nfev={nfev} cost={rob.cost:.6g} new={cost_new:.6g} ratio={ratio:.3f} lam={lam:.2e}")
+            if ratio > _EXPAND_RATIO and lam <= _EXPAND_LAMBDA:
+                x_new, lin_new, rob_new = _expand(lay, x, step, (lin_new, rob_new), opts.loss, sigma2, bounded)
+                cost_new = rob_new.cost
             if ratio > 0:
                 accepted = True
                 reduction = rob.cost - cost_new

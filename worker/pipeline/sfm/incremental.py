@@ -62,10 +62,13 @@ class GrowResult:
 
 
 def _local_adjust(table: TrackTable, recon: Reconstruction, order: list[int], opts: GrowOptions) -> None:
+    """Adjust the last ``opts.local_window`` frames of ``order`` and the points they see, the
+    earlier frames that see those points held; then reject outliers in ``order``."""
     moving = order[-opts.local_window :]
     held = order[: -opts.local_window] if len(order) > opts.local_window else order[:1]
     frames = order if len(order) <= opts.local_window else held + moving
-    adjust(table, recon, frames, fixed_frames=held, max_nfev=opts.local_nfev, ftol=opts.ftol)
+    points_of = None if len(order) <= opts.local_window else moving
+    adjust(table, recon, frames, fixed_frames=held, max_nfev=opts.local_nfev, ftol=opts.ftol, points_of=points_of)
     reject_outliers(table, recon, opts.max_error_px, np.asarray(frames))
 
 

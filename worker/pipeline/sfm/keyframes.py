@@ -88,13 +88,23 @@ def pair_gric(x1: NDArray[np.float64], x2: NDArray[np.float64], sigma: float) ->
     return gric(eh, sigma, 2, 8) - gric(ef, sigma, 3, 7)
 
 
-def _measure(table: TrackTable, a: int, b: int, sigma: float) -> tuple[int, float, float]:
+def _shared_disparity(table: TrackTable, a: int, b: int) -> tuple[int, float]:
+    """Tracks shared by frames ``a`` and ``b`` and their median displacement (px)."""
     ia, ib = table.shared(a, b)
     if len(ia) == 0:
-        return 0, -np.inf, 0.0
-    x1, x2 = table.xy[ia], table.xy[ib]
-    disparity = float(np.median(np.linalg.norm(x1 - x2, axis=1)))
-    return len(ia), pair_gric(x1, x2, sigma), disparity
+        return 0, 0.0
+    return len(ia), float(np.median(np.linalg.norm(table.xy[ia] - table.xy[ib], axis=1)))
+
+
+def _gric_h_minus_f(table: TrackTable, a: int, b: int, sigma: float) -> float:
+    """:func:`pair_gric` of the tracks shared by frames ``a`` and ``b``."""
+    ia, ib = table.shared(a, b)
+    return pair_gric(table.xy[ia], table.xy[ib], sigma) if len(ia) else -np.inf
+
+
+def _keyframe(table: TrackTable, k: int, j: int, reason: str, shared: int, disp: float, sigma: float) -> Keyframe:
+    """Key-frame ``j`` chosen after ``k`` for ``reason``, with its GRIC difference for the report."""
+    return Keyframe(j, reason, shared, _gric_h_minus_f(table, k, j, sigma), disp)
 
 
 def select_keyframes(
@@ -111,34 +121,34 @@ def select_keyframes(
     while True:
         n_k = int(table.obs_per_frame[k])
         need = max(opts.min_shared, int(np.ceil(opts.min_shared_ratio * n_k)))
-        last_ok: Keyframe | None = None
+        last_ok: tuple[int, int, float] | None = None  # (frame, shared, disparity)
         chosen: Keyframe | None = None
         j = k + 1
         while j < table.n_frames:
-            shared, dg, disp = _measure(table, k, j, opts.sigma_px)
+            shared, disp = _shared_disparity(table, k, j)
             if shared < need:
                 if last_ok is not None:
-                    chosen = Keyframe(
-                        last_ok.frame, "continuity", last_ok.shared, last_ok.gric_h_minus_f, last_ok.disparity_px
-                    )
+                    chosen = _keyframe(table, k, last_ok[0], "continuity", last_ok[1], last_ok[2], opts.sigma_px)
                 elif shared >= 8:
-                    chosen = Keyframe(j, "continuity", shared, dg, disp)
+                    chosen = _keyframe(table, k, j, "continuity", shared, disp, opts.sigma_px)
                 else:  # the chain breaks: the next frame with tracks starts a new segment
                     nxt = next((f for f in frames if f > k), None)
                     chosen = Keyframe(nxt, "segment start", 0, 0.0, 0.0) if nxt is not None else None
                 break
-            current = Keyframe(j, "parallax", shared, dg, disp)
-            if dg > 0 and disp >= opts.min_disparity * diagonal_px:
-                chosen = current
-                break
+            # the GRIC fits (two RANSACs) only where the disparity test passes: the same choice
+            if disp >= opts.min_disparity * diagonal_px:
+                dg = _gric_h_minus_f(table, k, j, opts.sigma_px)
+                if dg > 0:
+                    chosen = Keyframe(j, "parallax", shared, dg, disp)
+                    break
             if j - k >= opts.max_gap:
-                chosen = Keyframe(j, "max_gap", shared, dg, disp)
+                chosen = _keyframe(table, k, j, "max_gap", shared, disp, opts.sigma_px)
                 break
-            last_ok = current
+            last_ok = (j, shared, disp)
             j += 1
         if chosen is None:
-            if last_ok is not None and last_ok.frame != k:  # the sequence ended: keep its last frame
-                out.append(Keyframe(last_ok.frame, "end", last_ok.shared, last_ok.gric_h_minus_f, last_ok.disparity_px))
+            if last_ok is not None and last_ok[0] != k:  # the sequence ended: keep its last frame
+                out.append(_keyframe(table, k, last_ok[0], "end", last_ok[1], last_ok[2], opts.sigma_px))
             break
         out.append(chosen)
         k = chosen.frame

@@ -8,12 +8,18 @@ The nearest neighbours are found exactly, by brute force, but as one BLAS produc
 ``|a − b|² = |a|² + |b|² − 2 a·b`` gives both directions' two nearest neighbours (the forward and
 the backward ratio test) from one (N1, N2) distance matrix, about five times faster than two
 ``cv2.BFMatcher.knnMatch`` calls. The SIFT features of each frame are computed once
-(:class:`SiftCache`) and shared by every pair and every caller that asks for the same number."""
+(:class:`SiftCache`) and shared by every pair and every caller that asks for the same number.
+
+The detections and the pairs run on :data:`THREADS` worker threads: OpenCV's SIFT and RANSAC and
+the BLAS product release the GIL, every task has its own SIFT object and counts, and the results
+are gathered in input order, so the matches are the same as one thread's."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -41,6 +47,22 @@ CLAHE_CLIP = 3.0
 """Clip limit of the local histogram equalisation before SIFT."""
 _ROW_BLOCK = 2048
 """Rows of the distance matrix computed at once (bounds its memory to ``_ROW_BLOCK × N2`` floats)."""
+THREADS = 2
+"""Worker threads of the SIFT detections and the pair matching (the machine's cores; 1: inline)."""
+
+_T = TypeVar("_T")
+_R = TypeVar("_R")
+
+
+def _map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
+    """``[fn(x) for x in items]``, on ``threads`` (default :data:`THREADS`) worker threads when
+    there is more than one item."""
+    threads = THREADS if threads is None else threads
+    work = list(items)
+    if threads <= 1 or len(work) < 2:
+        return [fn(x) for x in work]
+    with ThreadPoolExecutor(max_workers=min(threads, len(work))) as pool:
+        return list(pool.map(fn, work))
 
 
 def _two_best(
@@ -135,7 +157,8 @@ class SiftCache:
     SIFT's ``contrast_threshold`` and ``nfeatures`` = the budget. (The strongest ``n`` of a larger
     detection are the same keypoints, but SIFT returns them in another order, and the order steers
     the RANSAC sampling of the pair's verification: a detection per budget keeps the matches
-    exactly as they were.)"""
+    exactly as they were. Serving the loop closure's 3000-keypoint budget and the key-frames' 1500
+    from one detection saved 0.5 CPU-s on templeRing but moved dinoRing's focal error −5.5 → −6.8 %.)"""
 
     def __init__(self, image: ImageFn, contrast_threshold: float = CONTRAST_THRESHOLD, equalise: bool = True):
         self.image = image
@@ -149,20 +172,38 @@ class SiftCache:
         """Detections run so far."""
         return len(self._store)
 
+    def _equalised(self, frame: int) -> NDArray[np.uint8]:
+        """(H, W) uint8 grey image of ``frame``, equalised (read once; not thread-safe: the CLAHE
+        object keeps buffers)."""
+        gray = self._gray.get(frame)
+        if gray is None:
+            gray = self.image(frame)
+            if self.clahe is not None:
+                gray = np.asarray(self.clahe.apply(gray), np.uint8)
+            self._gray[frame] = gray
+        return gray
+
+    def _detect(self, gray: NDArray[np.uint8], max_features: int) -> Features:
+        """One detection (a SIFT object of its own: safe on a worker thread)."""
+        sift = cv2.SIFT.create(nfeatures=max_features, contrastThreshold=self.contrast_threshold)
+        return sift_features(gray, sift)
+
     def features(self, frame: int, max_features: int) -> Features:
         """The strongest ``max_features`` SIFT features of ``frame`` ((N, 2) float32 xy, (N, 128)
         float32 descriptors)."""
         key = (int(frame), int(max_features))
         if key not in self._store:
-            gray = self._gray.get(key[0])
-            if gray is None:
-                gray = self.image(key[0])
-                if self.clahe is not None:
-                    gray = np.asarray(self.clahe.apply(gray), np.uint8)
-                self._gray[key[0]] = gray
-            sift = cv2.SIFT.create(nfeatures=key[1], contrastThreshold=self.contrast_threshold)
-            self._store[key] = sift_features(gray, sift)
+            self._store[key] = self._detect(self._equalised(key[0]), key[1])
         return self._store[key]
+
+    def prefetch(self, frames: Sequence[int], max_features: int, threads: int | None = None) -> None:
+        """Detect the features of ``frames`` not computed yet, on ``threads`` (default
+        :data:`THREADS`) worker threads (the images are read and equalised first, in this thread)."""
+        n = int(max_features)
+        todo = [f for f in dict.fromkeys(int(f) for f in frames) if (f, n) not in self._store]
+        grays = [self._equalised(f) for f in todo]
+        for f, feat in zip(todo, _map(lambda g: self._detect(g, n), grays, threads), strict=True):
+            self._store[(f, n)] = feat
 
 
 @dataclass(frozen=True)
@@ -207,12 +248,19 @@ def sift_tracks(
     frames = [int(f) for f in frames]
     pos = {f: i for i, f in enumerate(frames)}
     cache = image if isinstance(image, SiftCache) else SiftCache(image, contrast_threshold, equalise)
+    cache.prefetch(frames, max_features)
     features: list[Features] = [cache.features(f, max_features) for f in frames]
+    index_pairs = [tuple(sorted((pos[a], pos[b]))) for a, b in pairs]
+
+    def match(ij: tuple[int, ...]) -> tuple[PairMatch | None, SiftCounts]:
+        own = SiftCounts()
+        return verified_matches(features[ij[0]], features[ij[1]], ratio, ransac_px, own), own
+
     counts = SiftCounts()
     matches: PairMatches = {}
-    for a, b in pairs:
-        i, j = sorted((pos[a], pos[b]))
-        m = verified_matches(features[i], features[j], ratio, ransac_px, counts)
+    for (i, j), (m, own) in zip(index_pairs, _map(match, index_pairs), strict=True):
+        for name in (f.name for f in fields(SiftCounts)):
+            setattr(counts, name, getattr(counts, name) + getattr(own, name))
         if m is not None:
             matches[(i, j)] = m
     empty = NewTracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), {})

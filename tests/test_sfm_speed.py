@@ -1,0 +1,194 @@
+"""Tests of the calibration's speed-ups (issue 3): each must give the answer of the code it replaced.
+
+* the closed-form 3 × 3 Cholesky inverse of the point blocks and the per-camera Gram products of the
+  normal equations against NumPy's batched LAPACK and a plain per-observation sum;
+* the step extension of the bundle adjuster (``bundle._expand``) on a Huber problem with gross
+  outliers: the same optimum (or a lower cost) in fewer steps, and nothing changes where it is off;
+* ``adjust(points_of=…)`` (local bundle adjustment over the points of the moving frames): the
+  points seen by held frames alone stay, the moving poses come out as with every point;
+* the SIFT pair matching on worker threads returns what one thread returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from tests.fixtures import arc_scene
+from tests.test_bundle import ring_scene
+from worker.pipeline.sfm import bundle, matching
+from worker.pipeline.sfm.adjust import adjust
+from worker.pipeline.sfm.bundle import BundleLayout, BundleOptions, bundle_adjust, rotations_from_rvecs
+from worker.pipeline.sfm.reconstruction import Reconstruction
+from worker.pipeline.sfm.threads import blas_threads
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread() -> Iterator[None]:
+    """As the stage runs (``sfm/threads.py``): OpenBLAS's threads crawl on shared cores."""
+    with blas_threads(1):
+        yield
+
+
+def test_cholesky3_inverse_matches_lapack() -> None:
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(500, 3, 3))
+    V = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+    V[:10] *= 1e6  # scales as different as the points' are
+    out = bundle._cholesky3_inverse(V)
+    assert out is not None
+    Linv, Vinv = out
+    L = np.linalg.cholesky(V)
+    np.testing.assert_allclose(Linv @ L, np.broadcast_to(np.eye(3), V.shape), atol=1e-9)
+    np.testing.assert_allclose(np.triu(Linv, 1), 0.0)
+    np.testing.assert_allclose(Vinv, np.linalg.inv(V), rtol=1e-8, atol=1e-12 * np.abs(np.linalg.inv(V)).max())
+    bad = V.copy()
+    bad[3] = np.diag([1.0, -1.0, 1.0])  # not positive definite
+    assert bundle._cholesky3_inverse(bad) is None
+    bad[3] = np.nan
+    assert bundle._cholesky3_inverse(bad) is None
+
+
+def test_normal_equation_blocks_match_per_observation_sums() -> None:
+    """The per-camera Gram products (one BLAS call per camera) and the element-wise 3 × 3 point
+    blocks equal the sums of the per-observation ``JᵀJ``; a camera without observations gets 0."""
+    rng = np.random.default_rng(1)
+    problem = ring_scene(n_cams=6, n_pts=40)
+    keep = ~((problem.obs_cam == 4) | (rng.random(len(problem.obs_cam)) < 0.3))  # camera 4 unobserved
+    problem = dataclasses.replace(
+        problem, obs_cam=problem.obs_cam[keep], obs_pt=problem.obs_pt[keep], obs_xy=problem.obs_xy[keep]
+    )
+    lay = BundleLayout(problem, BundleOptions(refine=frozenset({"f", "k1"})))
+    J = rng.normal(size=(lay.n_obs, 2, 8))
+    expected = np.zeros((lay.n_cams, 8, 8))
+    np.add.at(expected, lay.cam, J.transpose(0, 2, 1) @ J)
+    np.testing.assert_allclose(lay.camera_gram(J), expected, rtol=1e-12, atol=1e-12)
+    assert not lay.camera_gram(J)[4].any()
+    Jp = rng.normal(size=(lay.n_obs, 2, 3))
+    np.testing.assert_allclose(bundle._gram3(Jp), Jp.transpose(0, 2, 1) @ Jp, rtol=1e-12, atol=1e-14)
+
+
+def _outlier_problem() -> bundle.BundleProblem:
+    """24 frames 2° apart, tracks three frames long (as a video's key-frames have many), 0.3 px
+    noise and 20 % of the observations 6 px off; poses (but frame 0), points and f perturbed."""
+    scene = arc_scene(n_frames=24, step_deg=2.0, n_points=1500, half_width=2.0, focal=700.0, size=(640, 480))
+    rng = np.random.default_rng(3)
+    first = rng.integers(-2, 24, len(scene.points))
+    f = np.arange(24)[:, None]
+    cam, pt = np.nonzero(scene.visibility() & (f >= first) & (f < first + 3))
+    rvecs = bundle.rvecs_from_rotations(scene.R)
+    xy = bundle.project(scene.params, rvecs[cam], scene.t[cam], scene.points[pt])
+    bad = rng.random(len(cam)) < 0.2
+    angle = rng.uniform(0, 2 * np.pi, bad.sum())
+    xy += rng.normal(0, 0.3, xy.shape)
+    xy[bad] += 6.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    dR = rotations_from_rvecs(rng.normal(0, np.radians(0.3), (24, 3)))
+    dR[0] = np.eye(3)
+    R = dR @ scene.R
+    C = -np.einsum("fji,fj->fi", scene.R, scene.t) + np.r_[[np.zeros(3)], rng.normal(0, 0.02, (23, 3))]
+    return bundle.BundleProblem(
+        params=scene.params * np.array([1.02, 1, 1, 1, 1]),
+        rvecs=bundle.rvecs_from_rotations(R),
+        tvecs=-np.einsum("fij,fj->fi", R, C),
+        points=scene.points + rng.normal(0, 0.02, scene.points.shape),
+        obs_cam=cam.astype(np.int64),
+        obs_pt=pt.astype(np.int64),
+        obs_xy=xy,
+    )
+
+
+def _cost(result: bundle.BundleResult, scale_px: float) -> float:
+    return bundle._robust("huber", result.residuals, scale_px**2).cost
+
+
+def test_step_extension_reaches_the_optimum_in_fewer_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Huber with a 3 px scale over 6 px outliers on short tracks: the IRLS tail, where plain steps
+    gain about twice what the model predicts, each a tiny fraction of the cost. With the extension
+    the solver stops on the same test at a cost no higher, in far fewer steps (28 against 50)."""
+    start = _outlier_problem()
+    opts = BundleOptions(refine=frozenset({"f"}), loss="huber", loss_scale_px=3.0, max_nfev=200, ftol=1e-9)
+    extended = bundle_adjust(start, opts)
+    monkeypatch.setattr(bundle, "_EXPAND_RATIO", np.inf)
+    plain = bundle_adjust(start, opts)
+    assert extended.success and plain.success, (extended.message, plain.message)
+    assert extended.nfev < 0.75 * plain.nfev, (extended.nfev, plain.nfev)
+    assert _cost(extended, 3.0) <= _cost(plain, 3.0) * (1 + 1e-9), (_cost(extended, 3.0), _cost(plain, 3.0))
+
+
+def test_short_runs_are_never_extended(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The local adjustments (≤ 8 steps from λ = 1e-3) take exactly the steps they took before
+    the extension: λ falls at most 3× per accepted step, so it cannot reach the extension's
+    damping bound within them."""
+    assert bundle._LAMBDA0 / 3.0**8 > bundle._EXPAND_LAMBDA
+    start = _outlier_problem()
+    short = BundleOptions(refine=frozenset({"f"}), loss="huber", loss_scale_px=3.0, max_nfev=8, ftol=1e-9)
+    gated = bundle_adjust(start, short)
+    monkeypatch.setattr(bundle, "_EXPAND_RATIO", np.inf)
+    np.testing.assert_array_equal(gated.residuals, bundle_adjust(start, short).residuals)
+
+
+def test_expand_never_raises_the_cost() -> None:
+    start = _outlier_problem()
+    lay = BundleLayout(start, BundleOptions(refine=frozenset({"f"})))
+    x = lay.x0
+    rng = np.random.default_rng(3)
+    for scale in (1e-4, 1e-2, 1.0):
+        step = scale * rng.normal(size=x.shape) * np.abs(x).clip(1e-3)
+        lin = lay.linearise(x + step, jac=False)
+        rob = bundle._robust("huber", lin.e, 9.0)
+        best_x, best_lin, best_rob = bundle._expand(lay, x, step, (lin, rob), "huber", 9.0, np.zeros(0, np.intp))
+        assert best_rob.cost <= rob.cost and best_lin.behind <= lin.behind
+        np.testing.assert_allclose(best_lin.e, lay.linearise(best_x, jac=False).e)
+
+
+def test_adjust_points_of_moving_frames() -> None:
+    """Frames 0–19 of a banded video, 0–14 held, 15–19 moving: with ``points_of`` the points that
+    only held frames see stay where they were, the others and the moving poses come out as with
+    every point in the problem (they are coupled to nothing that moves)."""
+    scene = arc_scene(n_frames=20, step_deg=1.5, n_points=800, half_width=2.0, focal=700.0, size=(640, 480))
+    rng = np.random.default_rng(5)
+    start = rng.integers(-7, 20, len(scene.points))
+    f = np.arange(20)[:, None]
+    table = scene.tracks(seen=scene.visibility() & (f >= start) & (f < start + 8))
+    recon = Reconstruction.empty(table, scene.params)
+    for k in range(20):
+        dR = rotations_from_rvecs(rng.normal(0, np.radians(0.2), 3))[0] if k >= 15 else np.eye(3)
+        recon.set_pose(k, dR @ scene.R[k], scene.t[k] + (rng.normal(0, 0.01, 3) if k >= 15 else 0.0))
+    recon.points[:] = scene.points + rng.normal(0, 0.01, scene.points.shape)
+    recon.has_point[:] = True
+    held, moving = list(range(15)), list(range(15, 20))
+    full, local = recon.copy(), recon.copy()
+    adjust(table, full, held + moving, fixed_frames=held, max_nfev=30, ftol=1e-12)
+    summary = adjust(table, local, held + moving, fixed_frames=held, max_nfev=30, ftol=1e-12, points_of=moving)
+    seen_moving = np.zeros(len(scene.points), bool)
+    seen_moving[table.track[np.isin(table.frame, moving)]] = True
+    assert 0 < summary.points == int(np.sum(seen_moving & (np.bincount(table.track, minlength=800) >= 2)))
+    np.testing.assert_array_equal(local.points[~seen_moving], recon.points[~seen_moving])
+    np.testing.assert_allclose(local.points[seen_moving], full.points[seen_moving], atol=1e-7)
+    np.testing.assert_allclose(local.rvecs[moving], full.rvecs[moving], atol=1e-9)
+    np.testing.assert_allclose(local.tvecs[moving], full.tvecs[moving], atol=1e-8)
+    np.testing.assert_allclose(local.rvecs[moving], bundle.rvecs_from_rotations(scene.R)[moving], atol=1e-7)
+
+
+def test_threaded_sift_tracks_equal_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Detections and pairs on worker threads: the same tracks, positions and pair counts."""
+    rng = np.random.default_rng(4)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (260, 340)).astype(np.uint8), (0, 0), 1.6)
+    images: dict[int, NDArray[np.uint8]] = {
+        f: np.ascontiguousarray(base[10:250, 4 * f : 4 * f + 300], dtype=np.uint8) for f in range(5)
+    }
+    pairs = [(a, b) for a in range(5) for b in range(a + 1, 5)]
+
+    def run(threads: int) -> matching.NewTracks:
+        monkeypatch.setattr(matching, "THREADS", threads)
+        return matching.sift_tracks(matching.SiftCache(images.__getitem__), list(range(5)), pairs, max_features=400)
+
+    one, two = run(1), run(2)
+    assert len(one.track) > 200 and one.pairs == two.pairs
+    for a, b in ((one.track, two.track), (one.frame, two.frame), (one.xy, two.xy)):
+        np.testing.assert_array_equal(a, b)
