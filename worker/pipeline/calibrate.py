@@ -11,7 +11,11 @@
    fragment, then refined by every fragment's adjustment; radial distortion only where the data
    determines it (``sfm/selfcal.py``). The principal point stays at the image centre unless
    ``refine_principal_point``.
-5. **Merge** by robust similarities over shared key-frames and points (``sfm/merge.py``).
+5. **Merge** by robust similarities over shared key-frames and points (``sfm/merge.py``). For an
+   image set, the key-frames still missing are then registered across the weak links of its match
+   graph (``sfm/bridge.py``: PnP, or PnP through provisional points at the depths of their image
+   neighbours; fragments left out of the merge grown the same way and merged through a shared
+   camera).
 6. **Global bundle adjustment** of all key-frames and points, shared intrinsics, Huber loss,
    outlier rejection between rounds (``sfm/adjust.py`` over ``sfm/bundle.py``).
 7. **All frames**: each non-key frame resected against the final points and refined
@@ -40,6 +44,7 @@ from worker.pipeline.colmap_io import write_text
 from worker.pipeline.configs.calibrate import CalibrateConfig
 from worker.pipeline.runner import StageError
 from worker.pipeline.sfm.adjust import adjust, reject_outliers
+from worker.pipeline.sfm.bridge import BridgeOptions, bridge_fragments
 from worker.pipeline.sfm.camera import default_params
 from worker.pipeline.sfm.export import to_model
 from worker.pipeline.sfm.fragments import Fragment, calibrate_fragments, split_fragments
@@ -305,6 +310,38 @@ def leftover_fragments(
     return out
 
 
+def bridge_remaining(
+    table: TrackTable,
+    merged: Reconstruction,
+    recons: Sequence[Reconstruction | None],
+    others: list[int],
+    keyframes: list[int],
+    cfg: CalibrateConfig,
+) -> tuple[Reconstruction, dict[str, Any]]:
+    """The merged reconstruction with the key-frames of an image set that it lacks registered
+    (``sfm/bridge.py``: PnP, or PnP through provisional points where the match graph is too thin
+    for ordinary resection; ``others``: the indices in ``recons`` of the fragments the merge left
+    out, grown and merged again), and the report of what was done."""
+    opts = BridgeOptions(
+        ransac_px=cfg.ransac_threshold_px,
+        max_error_px=cfg.max_reprojection_error_px,
+        min_angle_deg=cfg.min_triangulation_angle_deg,
+    )
+    before = int(merged.registered.sum())
+    left = [(i, r) for i in others if (r := recons[i]) is not None]
+    out, results, steps = bridge_fragments(table, merged, [r for _, r in left], keyframes, opts)
+    names = ["merged", *[f"fragment {i}" for i, _ in left]]
+    return out, {
+        "registered_before": before,
+        "grown": [
+            {"from": name, "resected": r.resected, "bridged": r.bridged, "failed": r.failed}
+            for name, r in zip([*names, "after the merge"], results, strict=True)
+        ],
+        "merge_after_growing": [vars(s) | {"fragment": names[s.fragment]} for s in steps],
+        "registered": [int(f) for f in np.flatnonzero(out.registered)],
+    }
+
+
 def describe_keyframes(keyframes: list[Keyframe], names: list[str]) -> list[dict[str, Any]]:
     return [{"frame": k.frame, "name": names[k.frame], "why": k.describe()} for k in keyframes]
 
@@ -445,8 +482,14 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         merged, steps, unattached = merge_fragments(table, recons)
     if merged is None:
         raise StageError("no fragment could be calibrated: the tracks give no usable two-view geometry")
+    bridge_info: dict[str, Any] | None = None
+    if not is_video and not merged.registered[kf].all():
+        with timer.step("bridge"):
+            progress(0.63, "registering the remaining images across weak links")
+            merged, bridge_info = bridge_remaining(table, merged, recons, unattached, kf, cfg)
     for i in unattached:
-        failures.append(f"fragment {i} shares too few key-frames and points with the others and was left out")
+        if bridge_info is None or any(f not in bridge_info["registered"] for f in calibrated[i].registered):
+            failures.append(f"fragment {i} shares too few key-frames and points with the others and was left out")
     focals = [f.focal_px for f in calibrated if f.result is not None and len(f.registered) >= 3]
     if focals:
         merged.params[0] = float(np.median(focals))
@@ -542,6 +585,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         "matching": matching,
         "fragments": frag_report,
         "merge": [vars(s) for s in steps],
+        "bridge": bridge_info,
         "focal_search": search_info,
         "camera": {"model": "RADIAL", "f": f, "cx": cx, "cy": cy, "k1": k1, "k2": k2, "width": width, "height": height},
         "focal_px": f,
