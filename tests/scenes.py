@@ -104,3 +104,14 @@ def ring_cameras(
 
 TWO_SPHERES = Spheres(centres=np.array([[0.0, 0.0, 0.0], [0.9, 0.6, 0.3]]), radii=np.array([0.8, 0.45]))
 """A large and a small sphere, overlapping, so each hides part of the other from some views."""
+
+
+@dataclass(frozen=True)
+class TexturedSpheres(Spheres):
+    """:class:`Spheres` with a fine texture (stripes a few pixels wide in the ring cameras'
+    images), which a photo-consistency test can lock onto."""
+
+    def albedo(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        x, y, z = points.T
+        a = np.sin(41 * x + 7 * z) * np.sin(37 * y - 11 * z) + 0.5 * np.sin(53 * z + 23 * x - 17 * y)
+        return np.stack([128 + 70 * a, 120 + 60 * np.sin(47 * y + 31 * z), 128 - 60 * a], axis=1)

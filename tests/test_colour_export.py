@@ -156,7 +156,7 @@ def test_gl_depth_maps_match_the_reference_rasteriser(plain: Path) -> None:
     try:
         for j, view in enumerate(views):  # view j's depth map goes to band j (j views pending)
             a, b = gl.depth_map(view.camera, view.pose), ref.depth_map(view.camera, view.pose)
-            gl.add_view(j, colour._read_frame(view), view.camera, view.pose, view.gain, 2 * VOXEL, ColourConfig())
+            gl.add_view(j, colour.read_frame(view), view.camera, view.pose, view.gain, 2 * VOXEL, ColourConfig())
             covered = np.isfinite(a) & np.isfinite(b)
             assert np.mean(np.isfinite(a) == np.isfinite(b)) > 0.999
             assert covered.sum() > 0.05 * a.size

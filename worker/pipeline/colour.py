@@ -195,7 +195,8 @@ def depth_proxy(
     return rep, f, float(np.percentile(offset, 99)) if len(offset) else 0.0
 
 
-def _read_frame(view: View) -> NDArray[np.uint8]:
+def read_frame(view: View) -> NDArray[np.uint8]:
+    """The view's (H, W, 3) uint8 BGR frame, checked against its camera's size."""
     image = cv2.imread(str(view.file), cv2.IMREAD_COLOR)
     if image is None:
         raise StageError(f"cannot read frame {view.file.name}")
@@ -245,7 +246,7 @@ def colour_vertices(
     timings = {"proxy": 0.0, "setup": 0.0, "read_wait": 0.0, "views": 0.0, "finish": 0.0}
     pool = ThreadPoolExecutor(max_workers=_READERS)
     # Frames are decoded ahead (cv2 releases the GIL) while the proxy is built and the sampler works.
-    pending = [pool.submit(_read_frame, v) for v in views[:_READ_AHEAD]]
+    pending = [pool.submit(read_frame, v) for v in views[:_READ_AHEAD]]
     sampler = None
     try:
         t0 = time.perf_counter()
@@ -258,7 +259,7 @@ def colour_vertices(
             t0 = time.perf_counter()
             image = pending.pop(0).result()
             if j + _READ_AHEAD < len(views):
-                pending.append(pool.submit(_read_frame, views[j + _READ_AHEAD]))
+                pending.append(pool.submit(read_frame, views[j + _READ_AHEAD]))
             t1 = time.perf_counter()
             sampler.add_view(j, image, view.camera, view.pose, view.gain, tolerance, cfg)
             timings["read_wait"] += t1 - t0

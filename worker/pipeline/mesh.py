@@ -506,6 +506,27 @@ def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], fl
     return occ, world, voxel, on_ground
 
 
+def refine_step(
+    root: Path,
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.integer],
+    cfg: MeshConfig,
+    voxel: float,
+    progress: ProgressFn,
+) -> tuple[NDArray[np.float64], dict[str, Any]]:
+    """The vertices after the photo-consistent refinement (:mod:`worker.pipeline.refine`) when it
+    is on and the workspace has cameras and frames, else as they are; and what it did."""
+    if cfg.refine.enabled == "off":
+        return vertices, {"skipped": "off"}
+    from worker.pipeline import refine  # cv2 and the frames: only when refining
+
+    progress(0.75, "refining the surface against the frames")
+    views = refine.workspace_views(root, cfg.refine.views)
+    if views is None:
+        return vertices, {"skipped": "the workspace has no calibration/ or frames/"}
+    return refine.refine_surface(vertices, faces, views, cfg.refine, voxel)
+
+
 def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[str, Any]:
     """Mesh ``carve/volume.npz`` into ``surface/surface.npz`` (see the module docstring)."""
     t0 = time.perf_counter()
@@ -530,8 +551,11 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     faces = net.faces
     if np.linalg.det(world[:3, :3]) < 0:  # a mirroring world_from_voxel flips orientation
         faces = faces[:, ::-1].copy()
-    normals = vertex_normals(vertices, faces)
     t3 = time.perf_counter()
+    refined = refine_step(root, vertices, faces, cfg, voxel, progress)
+    vertices = refined[0]
+    normals = vertex_normals(vertices, faces)
+    t4 = time.perf_counter()
     topo = topology(faces, len(vertices))
     (out / SURFACE_FILE).parent.mkdir(parents=True, exist_ok=True)
     np.savez(
@@ -557,11 +581,13 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
         "resampled_by": [round(float(x), 4) for x in scale],
         "voxel_size": voxel,
         "last_iteration_max_move_voxels": round(net.moved, 6),
+        "refine": refined[1],
         "topology": topo,
         "time_s": {
             "cleanup": round(t1 - t0, 4),
             "surface_net": round(t2 - t1, 4),
-            "resample_normals": round(t3 - t2, 4),
+            "resample": round(t3 - t2, 4),
+            "refine": round(t4 - t3, 4),
             "total": round(time.perf_counter() - t0, 4),
         },
     }

@@ -120,9 +120,9 @@ STAGES: tuple[Stage, ...] = (
         target="worker.pipeline.mesh:run",
         config=MeshConfig,
         weight=0.4,
-        inputs=("carve",),
+        inputs=("carve", "frames", "calibration"),
         outputs=("surface",),
-        summary="SurfaceNets (Gibson 1998) over the carved volume, relaxed, triangulated, decimated",
+        summary="SurfaceNets (Gibson 1998) over the carved volume, relaxed, decimated, refined by multi-view NCC",
     ),
     Stage(
         name="colour",

@@ -2,9 +2,85 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from worker.pipeline.configs.base import StageConfig
+
+
+class RefineConfig(StageConfig):
+    """Photo-consistent refinement of the mesh (:mod:`worker.pipeline.refine`): each vertex moves
+    along its normal to the depth where its views' patches correlate best."""
+
+    enabled: Literal["auto", "off"] = "auto"
+    """``auto``: refine when the workspace has cameras (``calibration/``) and frames; ``off``:
+    the mesh stays where SurfaceNets put it."""
+
+    views: int = Field(24, ge=2, le=256)
+    """Registered frames compared, evenly spread over the sequence."""
+
+    views_per_vertex: int = Field(5, ge=2, le=16)
+    """Each vertex compares its this many most frontal views (the most frontal is the reference)."""
+
+    min_cos: float = Field(0.3, ge=0.0, lt=1.0)
+    """A view counts for a vertex only when ``cos θ ≥ min_cos`` (θ between the normal and the
+    direction to the camera): grazing views stretch the patch and correlate poorly."""
+
+    inward: float = Field(6.0, ge=0.0, le=20.0)
+    """Deepest offset searched into the solid, in voxels (carving errs outward)."""
+
+    outward: float = Field(4.0, ge=0.0, le=20.0)
+    """Farthest offset searched out of the solid, in voxels. A range much deeper than it is
+    wide biases the vertices whose scores are flat (a random peak) inward: synthetic_stele, true
+    cameras, F-score at 2 % 86.2 % with 1 outward / 5 inward, 88.0 % with 4 / 6."""
+
+    step: float = Field(0.75, gt=0.0, le=4.0)
+    """Offset step, in voxels (the peak is refined between steps by a parabola)."""
+
+    patch: int = Field(5, ge=3, le=11)
+    """Patch side, in samples (odd)."""
+
+    spacing: float = Field(0.6, gt=0.0, le=4.0)
+    """Distance between patch samples on the tangent plane, in voxels."""
+
+    silhouette_margin: float = Field(3.0, ge=0.0, le=20.0)
+    """A view's patch counts only this many voxels or more inside the mesh's outline in that
+    view (its silhouette, and its inner occluding edges): the carved mesh is fatter than the
+    object, and a patch across the object's edge correlates between views on the edge against
+    what lies behind, not on the surface."""
+
+    depth_jump: float = Field(12.0, gt=0.0, le=100.0)
+    """Neighbouring pixels of a view's depth map whose depths differ by more than this many
+    voxels make an inner occluding edge (one part of the mesh in front of another). The carved
+    surface's own voxel steps jump by up to ~12 voxels at grazing angles (synthetic_stele: 99th
+    percentile 12.6): F-score at 2 % 86.8 % with 4, 89.9 % with 10, 90.2 % with 16."""
+
+    min_contrast: float = Field(0.15, ge=0.0, le=2.0)
+    """A vertex's score curve must peak at least this much above its median to count at all
+    (its confidence grows over the next 0.25). Smooth colour gradients correlate at every offset:
+    the tests' smooth spheres peak a median 0.045 above (90th percentile 0.15), synthetic_stele's
+    stone 0.34 (10th percentile 0.11)."""
+
+    cell: float = Field(1.0, ge=0.0, le=8.0)
+    """Scores are computed for one vertex per cube of this many voxels (the rest follow through
+    the smoothing); 0 scores every vertex."""
+
+    max_scored: int = Field(120_000, ge=1000)
+    """At most about this many vertices are scored: a finer mesh gets coarser cells (the time
+    goes with the number scored: synthetic_stele at 200 voxels scores 95 k in ~10 s here)."""
+
+    smoothing: float = Field(1.0, ge=0.0, le=1000.0)
+    """λ of the screened-Laplacian regularisation of the offsets (larger: smoother)."""
+
+    iterations: int = Field(1, ge=1, le=10)
+    """Search-and-move passes (visibility is recomputed between them). A second pass moves the
+    vertices that the first put right on by another voxel, inward (synthetic_stele: F-score at 2 %
+    88.0 % after one pass, 84.9 % after two)."""
+
+    depth_faces: int = Field(30_000, ge=0)
+    """Visibility depth maps are rendered from a vertex-clustered proxy of about this many faces
+    (as in the colour stage; 0: the full mesh)."""
 
 
 class MeshConfig(StageConfig):
@@ -38,3 +114,6 @@ class MeshConfig(StageConfig):
     """When the carving box stands on the ground (``carve/volume.npz`` has ``floor_on_ground``),
     leave the mesh open there: the faces on the box's floor are the cut through the object's foot,
     not a surface of it. ``false``: keep them (a closed mesh, e.g. for 3D printing)."""
+
+    refine: RefineConfig = RefineConfig()
+    """Photo-consistent refinement of the mesh after meshing (needs cameras and frames)."""

@@ -1,0 +1,106 @@
+"""The photo-consistent refinement of the mesh (worker.pipeline.refine): a textured sphere,
+meshed from a volume carved too fat, comes back to its true radius; a textureless one stays put;
+the parts (parabolic peak, screened-Laplacian smoothing) on exact inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.scenes import Spheres, TexturedSpheres, ring_cameras
+from worker.pipeline import refine
+from worker.pipeline.configs.mesh import RefineConfig
+from worker.pipeline.mesh import surface_net
+
+RADIUS = 0.8
+VOXEL = 0.04
+
+
+def fat_sphere_mesh(extra_voxels: float) -> tuple[np.ndarray, np.ndarray]:
+    """SurfaceNet of a sphere of radius RADIUS + extra_voxels · VOXEL, in world units."""
+    n = 56
+    lo = np.full(3, -(n - 1) / 2 * VOXEL)
+    occ = Spheres(np.zeros((1, 3)), np.array([RADIUS + extra_voxels * VOXEL])).occupancy(lo, VOXEL, (n, n, n))
+    net = surface_net(occ.astype(bool))
+    return net.vertices * VOXEL + lo, net.faces
+
+
+def views_of(scene: Spheres, count: int = 16) -> list[refine.RefineView]:
+    camera, poses = ring_cameras(count)
+    return [refine.RefineView(camera, p, scene.render(camera, p).astype(np.float32)) for p in poses]
+
+
+def radius_error_voxels(vertices: np.ndarray) -> np.ndarray:
+    return (np.linalg.norm(vertices, axis=1) - RADIUS) / VOXEL
+
+
+@pytest.fixture(scope="module")
+def fat_mesh() -> tuple[np.ndarray, np.ndarray]:
+    return fat_sphere_mesh(2.5)
+
+
+def test_textured_sphere_comes_back_to_its_radius(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    before = radius_error_voxels(vertices)
+    assert np.median(before) > 2.0  # the input is fat by 2.5 voxels
+    out, report = refine.refine_surface(
+        vertices, faces, views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS]))), RefineConfig(), VOXEL
+    )
+    after = radius_error_voxels(out)
+    seen = np.abs(vertices[:, 2]) < 0.4  # the ring cameras face the sphere's middle band (±30°)
+    assert abs(np.median(after[seen])) < 0.2, np.median(after[seen])
+    assert np.percentile(np.abs(after[seen]), 90) < 0.6
+    assert report["passes"][0]["confident_share"] > 0.5
+    assert report["moved_inward_voxels"]["median"] > 1.5
+
+
+def test_textureless_sphere_stays_put(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    class Plain(Spheres):
+        def albedo(self, points: np.ndarray) -> np.ndarray:
+            return np.full((len(points), 3), 140.0)
+
+    vertices, faces = fat_mesh
+    out, report = refine.refine_surface(
+        vertices, faces, views_of(Plain(np.zeros((1, 3)), np.array([RADIUS]))), RefineConfig(), VOXEL
+    )
+    assert report["passes"][0]["confident_share"] == 0.0
+    assert np.max(np.linalg.norm(out - vertices, axis=1)) < 0.05 * VOXEL
+
+
+def test_best_offset_is_the_parabola_peak() -> None:
+    offsets = np.arange(-4, 6.01, 0.75)
+    peaks = np.array([0.3, -1.1, 2.6])
+    score = 0.9 - 0.1 * (offsets[None, :] - peaks[:, None]) ** 2
+    partners = np.repeat(np.array([[3], [3], [1]]), len(offsets), axis=1)
+    best, confidence = refine.best_offsets(score, partners, offsets, 0.15)
+    np.testing.assert_allclose(best, peaks, atol=1e-9)
+    assert confidence[0] > 0.5 and confidence[2] == 0.0  # one partner view: no confidence
+
+
+def test_smoothing_fills_unscored_vertices_and_keeps_agreeing_ones(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    n = len(vertices)
+    rng = np.random.default_rng(0)
+    weight = np.where(rng.random(n) < 0.3, 1.0, 0.0)
+    out = refine.smooth_offsets(np.full(n, 0.1), weight, faces, 1.0)
+    np.testing.assert_allclose(out, 0.1, atol=0.015)  # the unscored follow their neighbours
+    cap = np.where(vertices[:, 2] > 0.5, 1.0, 0.0)
+    out = refine.smooth_offsets(np.full(n, 0.1), cap, faces, 1.0)
+    assert np.all(np.abs(out[cap > 0] - 0.1) < 0.02)
+    assert np.all(np.abs(out[vertices[:, 2] < -0.5]) < 0.005)  # far from any confident vertex: stays
+    spike = np.zeros(n)
+    spike[0] = 1.0  # one confident outlier among confident zeros is outvoted
+    out = refine.smooth_offsets(spike, np.ones(n), faces, 4.0)
+    assert abs(out[0]) < 0.3
+
+
+def test_sample_matches_bilinear_interpolation() -> None:
+    rng = np.random.default_rng(1)
+    image = rng.random((40, 50, 3)).astype(np.float32) * 255
+    uv = rng.uniform([0, 0], [48.9, 38.9], size=(5000, 2))
+    x0, y0 = np.floor(uv).astype(int).T
+    fx, fy = (uv[:, 0] - x0)[:, None], (uv[:, 1] - y0)[:, None]
+    want = (image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx) * (1 - fy) + (
+        image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    ) * fy
+    np.testing.assert_allclose(refine.sample(image, uv), want, atol=0.1)
