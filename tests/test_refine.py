@@ -4,12 +4,14 @@ the parts (parabolic peak, screened-Laplacian smoothing) on exact inputs."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from tests.scenes import Spheres, TexturedSpheres, ring_cameras
-from worker.pipeline import refine
-from worker.pipeline.configs.mesh import RefineConfig
+from worker.pipeline import mesh, refine
+from worker.pipeline.configs.mesh import MeshConfig, RefineConfig
 from worker.pipeline.mesh import surface_net
 
 RADIUS = 0.8
@@ -104,3 +106,31 @@ def test_sample_matches_bilinear_interpolation() -> None:
         image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
     ) * fy
     np.testing.assert_allclose(refine.sample(image, uv), want, atol=0.1)
+
+
+@pytest.mark.parametrize("hull", [False, True])
+def test_mesh_stage_refines_unless_the_volume_is_a_visual_hull(tmp_path: Path, hull: bool) -> None:
+    from tests.test_colour_export import _workspace
+
+    root = _workspace(tmp_path, None)  # frames and cameras of two spheres, their exact volume
+    with np.load(root / "carve" / "volume.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(root / "carve" / "volume.npz", **arrays, silhouette_carved=np.bool_(hull))
+    report = mesh.run(root, root, MeshConfig(), lambda f, m: None)
+    if hull:
+        assert "silhouette" in report["refine"]["skipped"]
+        forced = mesh.run(root, root, MeshConfig(refine=RefineConfig(enabled="on")), lambda f, m: None)
+        assert forced["refine"]["views"] == 12
+    else:
+        assert report["refine"]["views"] == 12 and len(report["refine"]["passes"]) == 1
+    off = mesh.run(root, root, MeshConfig(refine=RefineConfig(enabled="off")), lambda f, m: None)
+    assert off["refine"] == {"skipped": "off"}
+
+
+def test_mesh_stage_without_cameras_skips_the_refinement(tmp_path: Path) -> None:
+    (tmp_path / "carve").mkdir()
+    n = 24
+    occ = Spheres(np.zeros((1, 3)), np.array([0.3])).occupancy(np.full(3, -0.46), VOXEL, (n, n, n))
+    np.savez(tmp_path / "carve" / "volume.npz", occupancy=occ, world_from_voxel=np.diag([VOXEL] * 3 + [1.0]))
+    report = mesh.run(tmp_path, tmp_path, MeshConfig(), lambda f, m: None)
+    assert "no calibration" in report["refine"]["skipped"]

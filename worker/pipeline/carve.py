@@ -384,6 +384,7 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         world_from_voxel=frame.world_from_voxel(),
         box_from_world=frame.box_from_world,
         floor_on_ground=np.bool_(frame.ground is not None),
+        silhouette_carved=np.bool_(use_hull),
         voxel_size=np.float64(grid.voxel_size),
         box_min=grid.box_min,
         box_max=grid.box_max,

@@ -30,7 +30,8 @@ Method (all steps vectorised over the whole grid; no Python loop over voxels):
    per cut, and ``topology`` reports it (``closed_manifold`` false).
 
 Input: ``carve/volume.npz`` (``occupancy`` (X, Y, Z) uint8, ``world_from_voxel`` (4, 4) float64
-mapping a voxel index (its centre) to world, ``voxel_size``; optional ``floor_on_ground``).
+mapping a voxel index (its centre) to world, ``voxel_size``; optional ``floor_on_ground``,
+``silhouette_carved``).
 Output: ``surface/surface.npz``:
 
 | array | shape, type | meaning |
@@ -487,7 +488,22 @@ def _representatives(
 # the stage
 
 
-def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], float, bool]:
+@dataclass(frozen=True)
+class Volume:
+    """``carve/volume.npz`` as the mesh stage reads it."""
+
+    occupancy: NDArray[np.bool_]
+    """(X, Y, Z) solid voxels."""
+    world_from_voxel: NDArray[np.float64]
+    """(4, 4) voxel index (its centre) → world."""
+    voxel_size: float
+    on_ground: bool
+    """The box's floor stands on the ground (``floor_on_ground``)."""
+    silhouette_carved: bool
+    """The silhouette pre-carve (visual hull) shaped it (``silhouette_carved``)."""
+
+
+def _load_volume(root: Path) -> Volume:
     path = root / VOLUME_FILE
     if not path.is_file():
         raise StageError(f"no carved volume at {VOLUME_FILE} (run the carve stage first)")
@@ -499,11 +515,12 @@ def _load_volume(root: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64], fl
         world = np.asarray(z["world_from_voxel"], dtype=np.float64)
         voxel = float(z["voxel_size"]) if "voxel_size" in z.files else float(np.cbrt(abs(np.linalg.det(world[:3, :3]))))
         on_ground = bool(z["floor_on_ground"]) if "floor_on_ground" in z.files else False
+        hull = bool(z["silhouette_carved"]) if "silhouette_carved" in z.files else False
     if occ.ndim != 3 or world.shape != (4, 4):
         raise StageError(f"{VOLUME_FILE}: occupancy must be (X, Y, Z) and world_from_voxel (4, 4)")
     if not occ.any():
         raise StageError("the carved volume is empty: nothing to mesh (was everything carved away?)")
-    return occ, world, voxel, on_ground
+    return Volume(occ, world, voxel, on_ground, hull)
 
 
 def refine_step(
@@ -512,12 +529,18 @@ def refine_step(
     faces: NDArray[np.integer],
     cfg: MeshConfig,
     voxel: float,
+    silhouette_carved: bool,
     progress: ProgressFn,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """The vertices after the photo-consistent refinement (:mod:`worker.pipeline.refine`) when it
-    is on and the workspace has cameras and frames, else as they are; and what it did."""
+    is on (``auto``: unless the volume is a visual hull's, see ``RefineConfig.enabled``) and the
+    workspace has cameras and frames, else as they are; and what it did."""
     if cfg.refine.enabled == "off":
         return vertices, {"skipped": "off"}
+    if cfg.refine.enabled == "auto" and silhouette_carved:
+        return vertices, {
+            "skipped": "auto: the volume was carved from silhouettes (a turntable set on a dark background)"
+        }
     from worker.pipeline import refine  # cv2 and the frames: only when refining
 
     progress(0.75, "refining the surface against the frames")
@@ -530,7 +553,8 @@ def refine_step(
 def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[str, Any]:
     """Mesh ``carve/volume.npz`` into ``surface/surface.npz`` (see the module docstring)."""
     t0 = time.perf_counter()
-    occ, world, voxel, on_ground = _load_volume(root)
+    volume = _load_volume(root)
+    occ, world, voxel, on_ground = volume.occupancy, volume.world_from_voxel, volume.voxel_size, volume.on_ground
     progress(0.05, f"volume {occ.shape[0]}×{occ.shape[1]}×{occ.shape[2]}, {int(occ.sum())} solid voxels")
     occ, dropped_components, dropped_voxels = drop_small_components(occ, cfg.min_component_fraction)
     t1 = time.perf_counter()
@@ -552,7 +576,7 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     if np.linalg.det(world[:3, :3]) < 0:  # a mirroring world_from_voxel flips orientation
         faces = faces[:, ::-1].copy()
     t3 = time.perf_counter()
-    refined = refine_step(root, vertices, faces, cfg, voxel, progress)
+    refined = refine_step(root, vertices, faces, cfg, voxel, volume.silhouette_carved, progress)
     vertices = refined[0]
     normals = vertex_normals(vertices, faces)
     t4 = time.perf_counter()

@@ -13,9 +13,13 @@ class RefineConfig(StageConfig):
     """Photo-consistent refinement of the mesh (:mod:`worker.pipeline.refine`): each vertex moves
     along its normal to the depth where its views' patches correlate best."""
 
-    enabled: Literal["auto", "off"] = "auto"
-    """``auto``: refine when the workspace has cameras (``calibration/``) and frames; ``off``:
-    the mesh stays where SurfaceNets put it."""
+    enabled: Literal["auto", "on", "off"] = "auto"
+    """``on``: refine when the workspace has cameras (``calibration/``) and frames; ``auto``: the
+    same, except when the carve started from a silhouette pre-carve (a dark background: turntable
+    sets, whose object turns under a fixed light, so its shading is not the same surface colour
+    from view to view, and whose outline the hull already fixes; on the Middlebury ring videos
+    with our cameras refining lowered the mesh's silhouette IoU 0.969 → 0.952 (temple) and
+    0.961 → 0.947 (dino)); ``off``: the mesh stays where SurfaceNets put it."""
 
     views: int = Field(24, ge=2, le=256)
     """Registered frames compared, evenly spread over the sequence."""
