@@ -134,3 +134,18 @@ def test_mesh_stage_without_cameras_skips_the_refinement(tmp_path: Path) -> None
     np.savez(tmp_path / "carve" / "volume.npz", occupancy=occ, world_from_voxel=np.diag([VOXEL] * 3 + [1.0]))
     report = mesh.run(tmp_path, tmp_path, MeshConfig(), lambda f, m: None)
     assert "no calibration" in report["refine"]["skipped"]
+
+
+def test_a_view_that_sees_nothing_is_harmless(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    scene = TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS]))
+    views = views_of(scene, 8)
+    away = views[0].pose
+    flip = np.diag([-1.0, 1.0, -1.0])  # turned 180° about its y axis: the sphere is behind it
+    turned = type(away)(99, "away.png", away.camera_id, flip @ away.R, flip @ away.t)
+    views.append(refine.RefineView(views[0].camera, turned, scene.render(views[0].camera, turned).astype(np.float32)))
+    cos, masks = refine.view_cosines(
+        vertices, faces, mesh.vertex_normals(vertices, faces), views, RefineConfig(), VOXEL
+    )
+    assert not cos[:, -1].any() and not masks[-1].any()
+    assert cos[:, :-1].any()

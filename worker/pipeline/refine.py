@@ -59,8 +59,9 @@ _FLAT_LEVELS = 2.0
 of flat, noisy patches stays near 0 instead of correlating noise."""
 _REACH_EDGES = 8.0
 """How far (mesh edges) the smoothing carries a confident vertex's offset into unconfident ones."""
-_CHUNK = 6000
-"""Vertices scored at once (memory: chunk × views × offsets × patch² × 3 float32)."""
+_CHUNK = 4000
+"""Vertices scored at once (memory: chunk × views × offsets × patch² × 4 float32, ~110 MB with
+the defaults)."""
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ def view_cosines(
     proxy_v, proxy_f, offset = depth_proxy(vertices, faces, normals, cfg.depth_faces)
     corners = box_corners(proxy_v)
     tolerance = 2.0 * voxel + offset
-    margin = 2.0 + cfg.patch
+    border = 2.0 + cfg.patch
     out = np.zeros((len(vertices), len(views)), np.float32)
     masks: list[NDArray[np.float32]] = []
     for j, view in enumerate(views):
@@ -113,14 +114,15 @@ def view_cosines(
         cos = np.einsum("ij,ij->i", normals, to_eye) / np.linalg.norm(to_eye, axis=1)
         uv, z = project(cam, pose, vertices)
         ok = (cos >= cfg.min_cos) & (z > 0)
-        ok &= (uv[:, 0] >= margin) & (uv[:, 1] >= margin)
-        ok &= (uv[:, 0] <= cam.width - 1 - margin) & (uv[:, 1] <= cam.height - 1 - margin)
+        ok &= (uv[:, 0] >= border) & (uv[:, 1] >= border)
+        ok &= (uv[:, 0] <= cam.width - 1 - border) & (uv[:, 1] <= cam.height - 1 - border)
         idx = np.flatnonzero(ok)
         pix = np.floor(uv[idx] + 0.5).astype(np.int64)
         seen = ~(z[idx] > depth[pix[:, 1], pix[:, 0]] + tolerance)
         out[idx[seen], j] = cos[idx[seen]]
-        margin = cfg.silhouette_margin * voxel * cam.f / float(np.median(z[z > 0]))
-        masks.append(coverage(depth, margin, cfg.depth_jump * voxel))
+        front = z[z > 0]
+        outline_px = cfg.silhouette_margin * voxel * cam.f / float(np.median(front)) if len(front) else 0.0
+        masks.append(coverage(depth, outline_px, cfg.depth_jump * voxel))
     return out, masks
 
 
