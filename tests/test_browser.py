@@ -154,8 +154,10 @@ def test_viewer_of_a_finished_job(live: Service, tmp_path: Path) -> None:
     )
     # The job page draws the reports of every stage that has one.
     assert {"tracks-per-frame", "track-lengths", "exposure", "carve-sweeps", "crosscheck"} <= set(seen["reports"])
-    # Streamed: the Draco mesh arrived whole, all faces of the export report.
     stages: list[dict[str, Any]] = job["stages"]  # type: ignore[assignment]
+    refined = "offset_histogram" in next(s for s in stages if s["name"] == "mesh")["metrics"]["refine"]
+    assert ("mesh-refine" in seen["reports"]) == refined  # the refinement's histogram when it ran
+    # Streamed: the Draco mesh arrived whole, all faces of the export report.
     export = next(s for s in stages if s["name"] == "export")["metrics"]
     assert seen["mesh_faces"] == export["faces"]
     assert seen["mesh_bytes"] == export["files"]["mesh/mesh_draco.glb"]

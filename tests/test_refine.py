@@ -54,6 +54,10 @@ def test_textured_sphere_comes_back_to_its_radius(fat_mesh: tuple[np.ndarray, np
     assert np.percentile(np.abs(after[seen]), 90) < 0.6
     assert report["passes"][0]["confident_share"] > 0.5
     assert report["moved_inward_voxels"]["median"] > 1.5
+    hist = report["offset_histogram"]
+    assert sum(hist["counts"]) == len(vertices) and len(hist["edges_voxels"]) == len(hist["counts"]) + 1
+    peak = int(np.argmax(hist["counts"]))  # most vertices moved the 2.5 voxels the sphere was too fat
+    assert hist["edges_voxels"][peak] <= 2.5 <= hist["edges_voxels"][peak + 1] + 0.5
 
 
 def test_textureless_sphere_stays_put(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:

@@ -121,6 +121,19 @@ function carveSweeps(stages) {
   return figure('carve-sweeps', 'Voxels carved per sweep', stage, barChart(h, { title: 'Voxels carved per sweep', xLabel: 'sweep', yLabel: 'voxels carved' }), facts.join(' · '));
 }
 
+function meshRefinement(stages) {
+  const [stage, m] = metricsWith(stages, 'refine', 'mesh');
+  const r = m?.refine;
+  if (!isObj(r) || !isHistogram(r.offset_histogram)) return null;
+  const facts = [];
+  const pass = Array.isArray(r.passes) && isObj(r.passes[0]) ? r.passes[0] : null;
+  if (isNum(pass?.confident_share)) facts.push(`${formatNumber(100 * pass.confident_share, 3)} % of the scored vertices confident`);
+  if (isNum(r.moved_inward_voxels?.median)) facts.push(`median ${formatNumber(r.moved_inward_voxels.median, 3)} voxels inward`);
+  if (isNum(r.views)) facts.push(`${r.views} views`);
+  const plot = barChart(histogram(r.offset_histogram), { title: 'How far the refinement moved the vertices', xLabel: 'offset (voxels, + inward)', yLabel: 'vertices' });
+  return figure('mesh-refine', 'Surface refinement', stage, plot, facts.join(' · '));
+}
+
 /** Scalar leaves of an object as [dotted key, value] (short numeric arrays joined). */
 function flatten(obj, prefix = '', out = [], depth = 0) {
   if (!isObj(obj) || depth > 3) return out;
@@ -179,7 +192,7 @@ function crosscheck(stages) {
   return figure('crosscheck', 'Cross-check with pycolmap', stage, el('div', { class: 'kv-tables' }, blocks), m.skipped ? `skipped: ${m.skipped}` : null);
 }
 
-const BUILDERS = [tracksPerFrame, trackLengths, reprojection, exposure, carveSweeps, crosscheck];
+const BUILDERS = [tracksPerFrame, trackLengths, reprojection, exposure, carveSweeps, meshRefinement, crosscheck];
 
 /** Report figures for the job's stages (an empty list when none has a plottable report). */
 export function reportFigures(stages) {

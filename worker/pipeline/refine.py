@@ -334,9 +334,12 @@ def refine_surface(
                 },
             }
         )
+    edges = np.arange(-np.ceil(cfg.outward), np.ceil(cfg.inward) + 0.26, 0.5)
+    counts, _ = np.histogram(np.clip(moved / voxel, edges[0], edges[-1]), bins=edges)
     report = {
         "views": len(views),
         "passes": passes,
+        "offset_histogram": {"edges_voxels": [float(e) for e in edges], "counts": counts.tolist()},
         "moved_inward_voxels": {
             "median": round(float(np.median(moved)) / voxel, 4),
             "p10": round(float(np.percentile(moved, 10)) / voxel, 4),
