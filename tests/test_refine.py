@@ -148,8 +148,20 @@ def test_a_view_that_sees_nothing_is_harmless(fat_mesh: tuple[np.ndarray, np.nda
     flip = np.diag([-1.0, 1.0, -1.0])  # turned 180° about its y axis: the sphere is behind it
     turned = type(away)(99, "away.png", away.camera_id, flip @ away.R, flip @ away.t)
     views.append(refine.RefineView(views[0].camera, turned, scene.render(views[0].camera, turned).astype(np.float32)))
-    cos, masks = refine.view_cosines(
+    cos, masks, _backend = refine.view_cosines(
         vertices, faces, mesh.vertex_normals(vertices, faces), views, RefineConfig(), VOXEL
     )
     assert not cos[:, -1].any() and not masks[-1].any()
     assert cos[:, :-1].any()
+
+
+def test_gl_and_numpy_depth_maps_refine_alike(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    views = views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])), 8)
+    out = {}
+    for backend in ("gl", "numpy"):
+        out[backend], report = refine.refine_surface(vertices, faces, views, RefineConfig(backend=backend), VOXEL)
+        assert report["passes"][0]["backend"] == backend
+    moved = np.linalg.norm(out["gl"] - vertices, axis=1)
+    assert np.median(moved) > 1.5 * VOXEL
+    assert np.percentile(np.linalg.norm(out["gl"] - out["numpy"], axis=1), 99) < 0.05 * VOXEL

@@ -8,8 +8,9 @@ refinement of PMVS (Furukawa & Ponce 2010) and the depth search of plane-sweep s
 1996) do, over the mesh's own normals:
 
 1. **Visibility**: a depth map of the mesh (its vertex-clustered proxy,
-   :func:`worker.pipeline.colour.depth_proxy`) is rendered from each of ``views`` frames
-   (:func:`worker.pipeline.colour_np.rasterise_depth`); a vertex sees a view when it faces it
+   :func:`worker.pipeline.colour.depth_proxy`) is rendered from each of ``views`` frames (by the
+   colour stage's samplers: OpenGL through moderngl/EGL, or the NumPy reference rasteriser,
+   option ``backend``); a vertex sees a view when it faces it
    (``cos θ ≥ min_cos``), projects inside the image and is not behind the depth map. Each vertex
    keeps its ``views_per_vertex`` most frontal views; the first is the *reference*.
 2. **Depth search**: for offsets ``s`` from ``-outward`` to ``inward`` voxels (step ``step``),
@@ -45,8 +46,8 @@ from scipy import sparse
 from scipy.sparse.linalg import cg
 
 from worker.pipeline.colmap_io import CameraModel, ImagePose, read_model
-from worker.pipeline.colour import depth_proxy, read_frame, select_views
-from worker.pipeline.colour_np import box_corners, near_plane, project, rasterise_depth
+from worker.pipeline.colour import depth_proxy, make_sampler, read_frame, select_views
+from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import RefineConfig
 from worker.pipeline.mesh import vertex_normals
 from worker.pipeline.runner import StageError
@@ -97,19 +98,37 @@ def view_cosines(
     views: list[RefineView],
     cfg: RefineConfig,
     voxel: float,
-) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
+) -> tuple[NDArray[np.float32], list[NDArray[np.float32]], str]:
     """(V, N) float32: ``cos θ`` between each vertex's normal and its direction to each view
-    where the view sees the vertex (in front, inside the image with a margin of half a patch,
-    not occluded by the mesh), 0 where it does not; and each view's (H, W) :func:`coverage`."""
+    where the view sees the vertex (in front, inside the image with a margin of a few pixels,
+    not occluded by the mesh), 0 where it does not; each view's (H, W) :func:`coverage`; and the
+    backend that rendered the depth maps (``gl`` or ``numpy``)."""
     proxy_v, proxy_f, offset = depth_proxy(vertices, faces, normals, cfg.depth_faces)
-    corners = box_corners(proxy_v)
-    tolerance = 2.0 * voxel + offset
+    sampler, backend = make_sampler(cfg.backend, proxy_v, proxy_f, vertices, normals, 1)
+    try:
+        cos, masks = _view_cosines(sampler, vertices, normals, views, cfg, voxel, 2.0 * voxel + offset)
+    finally:
+        sampler.release()
+    return cos, masks, backend
+
+
+def _view_cosines(
+    sampler: Any,
+    vertices: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    views: list[RefineView],
+    cfg: RefineConfig,
+    voxel: float,
+    tolerance: float,
+) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
+    """:func:`view_cosines` with the depth maps of ``sampler`` (the colour stage's GL or NumPy
+    sampler over the depth proxy)."""
     border = 2.0 + cfg.patch
     out = np.zeros((len(vertices), len(views)), np.float32)
     masks: list[NDArray[np.float32]] = []
     for j, view in enumerate(views):
         cam, pose = view.camera, view.pose
-        depth = rasterise_depth(proxy_v, proxy_f, cam, pose, near_plane(corners, pose))
+        depth = sampler.depth_map(cam, pose)
         to_eye = pose.center - vertices
         cos = np.einsum("ij,ij->i", normals, to_eye) / np.linalg.norm(to_eye, axis=1)
         uv, z = project(cam, pose, vertices)
@@ -301,7 +320,7 @@ def refine_surface(
     for _ in range(cfg.iterations):
         t0 = time.perf_counter()
         normals = vertex_normals(v, f)
-        cos, masks = view_cosines(v, f, normals, views, cfg, voxel)
+        cos, masks, backend = view_cosines(v, f, normals, views, cfg, voxel)
         layers = [np.dstack([view.image, mask]) for view, mask in zip(views, masks, strict=True)]
         reps = representatives(v, cfg.cell * voxel)
         if len(reps) > cfg.max_scored:  # a fine mesh: coarser cells (a surface's count goes as 1/cell²)
@@ -323,6 +342,7 @@ def refine_surface(
         moved += s
         passes.append(
             {
+                "backend": backend,
                 "scored_vertices": len(reps),
                 "confident_share": round(float(np.mean(weight[reps] > 0.1)), 4),
                 "median_offset_voxels": round(float(np.median(s)) / voxel, 4),

@@ -86,6 +86,11 @@ class RefineConfig(StageConfig):
     """Visibility depth maps are rendered from a vertex-clustered proxy of about this many faces
     (as in the colour stage; 0: the full mesh)."""
 
+    backend: Literal["auto", "gl", "numpy"] = "auto"
+    """Where the visibility depth maps are rendered: ``gl`` (OpenGL 4.3, headless EGL),
+    ``numpy`` (the reference rasteriser, the same maps) or ``auto`` (GL, NumPy when no GL 4.3
+    context can be created)."""
+
 
 class MeshConfig(StageConfig):
     """Options of the ``mesh`` stage (binary volume → smooth triangle mesh)."""
