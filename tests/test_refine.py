@@ -29,7 +29,7 @@ def fat_sphere_mesh(extra_voxels: float) -> tuple[np.ndarray, np.ndarray]:
 
 def views_of(scene: Spheres, count: int = 16) -> list[refine.RefineView]:
     camera, poses = ring_cameras(count)
-    return [refine.RefineView(camera, p, scene.render(camera, p).astype(np.float32)) for p in poses]
+    return [refine.RefineView(camera, p, scene.render(camera, p)) for p in poses]
 
 
 def radius_error_voxels(vertices: np.ndarray) -> np.ndarray:
@@ -147,7 +147,7 @@ def test_a_view_that_sees_nothing_is_harmless(fat_mesh: tuple[np.ndarray, np.nda
     away = views[0].pose
     flip = np.diag([-1.0, 1.0, -1.0])  # turned 180° about its y axis: the sphere is behind it
     turned = type(away)(99, "away.png", away.camera_id, flip @ away.R, flip @ away.t)
-    views.append(refine.RefineView(views[0].camera, turned, scene.render(views[0].camera, turned).astype(np.float32)))
+    views.append(refine.RefineView(views[0].camera, turned, scene.render(views[0].camera, turned)))
     cos, masks, _backend = refine.view_cosines(
         vertices, faces, mesh.vertex_normals(vertices, faces), views, RefineConfig(), VOXEL
     )
@@ -165,3 +165,33 @@ def test_gl_and_numpy_depth_maps_refine_alike(fat_mesh: tuple[np.ndarray, np.nda
     moved = np.linalg.norm(out["gl"] - vertices, axis=1)
     assert np.median(moved) > 1.5 * VOXEL
     assert np.percentile(np.linalg.norm(out["gl"] - out["numpy"], axis=1), 99) < 0.05 * VOXEL
+
+
+def test_white_balance_between_views_does_not_matter(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    views = views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+    for k, view in enumerate(views[1::2]):  # every other view: its own gain and offset per channel
+        img = view.image.astype(np.float64)
+        img *= np.array([0.6, 1.0, 0.8]) + 0.05 * k
+        img += np.array([0.0, 10.0, 20.0])
+        view.image[:] = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    out, report = refine.refine_surface(vertices, faces, views, RefineConfig(), VOXEL)
+    band = np.abs(vertices[:, 2]) < 0.4
+    assert abs(np.median(radius_error_voxels(out)[band])) < 0.2
+    assert report["passes"][0]["confident_share"] > 0.5
+
+
+def test_an_open_rim_stays_and_fewer_than_two_views_change_nothing(fat_mesh: tuple[np.ndarray, np.ndarray]) -> None:
+    vertices, faces = fat_mesh
+    keep = np.all(vertices[faces][:, :, 2] > -0.3, axis=1)  # the sphere cut open below
+    cut = faces[keep]
+    rim = refine.boundary_vertices(cut, len(vertices))
+    assert rim.any() and np.all(vertices[rim, 2] < -0.2)
+    out, _report = refine.refine_surface(
+        vertices, cut, views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS]))), RefineConfig(), VOXEL
+    )
+    assert np.max(np.linalg.norm(out[rim] - vertices[rim], axis=1)) < 0.05 * VOXEL
+    assert np.median(np.linalg.norm(out - vertices, axis=1)) > 1.5 * VOXEL  # the rest did move
+    one = views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])), 1)
+    same, report = refine.refine_surface(vertices, faces, one, RefineConfig(), VOXEL)
+    assert np.array_equal(same, vertices) and "skipped" in report

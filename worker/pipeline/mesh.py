@@ -544,7 +544,10 @@ def refine_step(
     from worker.pipeline import refine  # cv2 and the frames: only when refining
 
     progress(0.75, "refining the surface against the frames")
-    views = refine.workspace_views(root, cfg.refine.views)
+    try:
+        views = refine.workspace_views(root, cfg.refine.views)
+    except StageError as e:  # cameras that match no frame: the mesh is still good without
+        return vertices, {"skipped": f"no views to refine from: {e}"}
     if views is None:
         return vertices, {"skipped": "the workspace has no calibration/ or frames/"}
     return refine.refine_surface(vertices, faces, views, cfg.refine, voxel)

@@ -24,10 +24,12 @@ refinement of PMVS (Furukawa & Ponce 2010) and the depth search of plane-sweep s
    ``cell`` voxels (the rest follow through step 3).
 3. **Regularisation**: a vertex's *confidence* is its best score times its contrast (best minus
    median score, less ``min_contrast``, ×4), both clipped to [0, 1]; 0 with fewer than two
-   partner views. (A smooth shading gradient correlates well at every offset: a flat curve.) The offsets
-   are the minimiser of ``Σ cᵢ (sᵢ − bᵢ)² + λ Σ_edges (sᵢ − sⱼ)²`` (screened Laplacian, conjugate
+   partner views at the peak or fewer than three offsets scored. (A smooth shading gradient
+   correlates well at every offset: a flat curve.) The offsets are the minimiser of
+   ``Σ cᵢ (sᵢ − bᵢ)² + λ Σ_edges (sᵢ − sⱼ)² + ε Σ sᵢ²`` (screened Laplacian, conjugate
    gradients; ``smoothing`` = λ), so textureless patches (no confidence) follow their neighbours
-   and single wrong peaks are outvoted.
+   within a few edges, single wrong peaks are outvoted, and the vertices of an open rim (the
+   mesh's cut on the ground) stay put.
 4. The vertices move by ``s`` along their normals; steps 1–3 repeat ``iterations`` times.
 """
 
@@ -58,21 +60,23 @@ _MAP_WIDTH = 1024
 _FLAT_LEVELS = 2.0
 """Patch standard deviations below this (grey levels; sensor noise) count as this much: the NCC
 of flat, noisy patches stays near 0 instead of correlating noise."""
+_PINNED = 100.0
+"""Weight that holds a boundary vertex at offset 0 in the smoothing."""
 _REACH_EDGES = 8.0
 """How far (mesh edges) the smoothing carries a confident vertex's offset into unconfident ones."""
 _CHUNK = 4000
-"""Vertices scored at once (memory: chunk × views × offsets × patch² × 4 float32, ~110 MB with
-the defaults)."""
+"""Vertices scored at once (memory: chunk × views × offsets × patch² × 3 float32, ~85 MB with
+the defaults, and as much again for the samples as they are read)."""
 
 
 @dataclass(frozen=True)
 class RefineView:
-    """One frame the refinement compares: its camera, cam_from_world pose and (H, W, 3) float32
+    """One frame the refinement compares: its camera, cam_from_world pose and (H, W, 3) uint8
     image (any channel order, the same for every view)."""
 
     camera: CameraModel
     pose: ImagePose
-    image: NDArray[np.float32]
+    image: NDArray[np.uint8]
 
 
 def workspace_views(root: Path, count: int) -> list[RefineView] | None:
@@ -88,7 +92,7 @@ def workspace_views(root: Path, count: int) -> list[RefineView] | None:
     views = select_views(read_json(index)["frames"], model, count, {}, root / "frames")
     with ThreadPoolExecutor(max_workers=2) as pool:
         images = list(pool.map(read_frame, views))
-    return [RefineView(v.camera, v.pose, img.astype(np.float32)) for v, img in zip(views, images, strict=True)]
+    return [RefineView(v.camera, v.pose, img) for v, img in zip(views, images, strict=True)]
 
 
 def view_cosines(
@@ -98,7 +102,7 @@ def view_cosines(
     views: list[RefineView],
     cfg: RefineConfig,
     voxel: float,
-) -> tuple[NDArray[np.float32], list[NDArray[np.float32]], str]:
+) -> tuple[NDArray[np.float32], list[NDArray[np.uint8]], str]:
     """(V, N) float32: ``cos θ`` between each vertex's normal and its direction to each view
     where the view sees the vertex (in front, inside the image with a margin of a few pixels,
     not occluded by the mesh), 0 where it does not; each view's (H, W) :func:`coverage`; and the
@@ -120,12 +124,12 @@ def _view_cosines(
     cfg: RefineConfig,
     voxel: float,
     tolerance: float,
-) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
+) -> tuple[NDArray[np.float32], list[NDArray[np.uint8]]]:
     """:func:`view_cosines` with the depth maps of ``sampler`` (the colour stage's GL or NumPy
     sampler over the depth proxy)."""
     border = 2.0 + cfg.patch
     out = np.zeros((len(vertices), len(views)), np.float32)
-    masks: list[NDArray[np.float32]] = []
+    masks: list[NDArray[np.uint8]] = []
     for j, view in enumerate(views):
         cam, pose = view.camera, view.pose
         depth = sampler.depth_map(cam, pose)
@@ -145,11 +149,12 @@ def _view_cosines(
     return out, masks
 
 
-def coverage(depth: NDArray[np.float32], margin: float, jump: float) -> NDArray[np.float32]:
-    """(H, W) float32: 1 where a patch may be sampled in a view with the (H, W) depth map
-    (``inf``: no surface), 0 within ``margin`` pixels of the mesh's outline in it: its silhouette
+def coverage(depth: NDArray[np.float32], margin: float, jump: float) -> NDArray[np.uint8]:
+    """(H, W) uint8: 255 where a patch may be sampled in a view with the (H, W) depth map
+    (``inf``: no surface), 0 within ``margin`` pixels of the mesh's outline in it — its silhouette
     against the background, and its inner occluding edges (neighbouring pixels whose depths
-    differ by more than ``jump``). A patch across such an edge mixes two surfaces, and the edge
+    differ by more than ``jump``) — and on the image's outer pixel ring (samples beyond the image
+    then interpolate towards 0). A patch across such an edge mixes two surfaces, and the edge
     correlates between views; the margin allows for the carved mesh being fatter than the
     object, whose outline therefore lies inside the mesh's."""
     r = max(int(np.ceil(margin)), 1)
@@ -158,12 +163,16 @@ def coverage(depth: NDArray[np.float32], margin: float, jump: float) -> NDArray[
     square = np.ones((3, 3), np.uint8)
     edge = (cv2.dilate(d, square) - cv2.erode(d, square) > jump) | ~finite
     near = cv2.dilate(edge.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-    return np.asarray(near == 0, np.float32)
+    out = np.where(near == 0, np.uint8(255), np.uint8(0))
+    out[[0, -1], :] = 0
+    out[:, [0, -1]] = 0
+    return out
 
 
-def sample(image: NDArray[np.float32], uv: NDArray[np.floating]) -> NDArray[np.float32]:
-    """(N, C) bilinear samples of an (H, W, C) float32 image at (N, 2) pixel positions (pixel
-    centres at integers; positions outside repeat the border)."""
+def sample(image: NDArray[Any], uv: NDArray[np.floating]) -> NDArray[np.float32]:
+    """(N, C) bilinear samples of an (H, W, C) image (uint8: OpenCV's fixed-point interpolation,
+    rounded to whole levels; float32) at (N, 2) pixel positions (pixel centres at integers;
+    positions outside repeat the border)."""
     n = len(uv)
     padded = np.zeros((n + (-n) % _MAP_WIDTH, 2), np.float32)
     padded[:n] = uv
@@ -206,16 +215,15 @@ def offset_scores(
     normals: NDArray[np.float64],
     chosen: NDArray[np.intp],
     views: list[RefineView],
-    layers: list[NDArray[np.float32]],
+    layers: list[NDArray[np.uint8]],
     offsets: NDArray[np.float64],
     grid: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Multi-view NCC of tangent-plane patches at each offset (module docstring, step 2).
 
     ``points`` (M, 3) and unit ``normals`` (M, 3); ``chosen`` (M, K) view indices, reference
-    first, ``-1`` for none; ``layers`` the views' (H, W, 4) images with their :func:`coverage` as a
-    fourth channel; ``offsets`` (S,) world lengths
-    inward; ``grid`` (P, 2) patch sample positions on the tangent plane (world lengths). Returns
+    first, ``-1`` for none; ``layers`` the views' (H, W, 4) uint8 images with their
+    :func:`coverage` (0 / 255) as a fourth channel; ``offsets`` (S,) world lengths inward; ``grid`` (P, 2) patch sample positions on the tangent plane (world lengths). Returns
     (M, S) float64 mean NCC over the partner views whose patches (and the reference's) lie on
     the mesh (−1 where none does) and (M, S) the number of those partners."""
     m, k = chosen.shape
@@ -235,11 +243,12 @@ def offset_scores(
             uv = patch_pixels(views[j], centres[flat], ends[0][flat], ends[1][flat], ga, gb)
             got = sample(layers[j], uv).reshape(len(rows), s, p, 4)
             patches[rows, slot] = got[..., :3]
-            on_mesh[rows, slot] = got[..., 3].min(axis=2) > 0.999
+            on_mesh[rows, slot] = got[..., 3].min(axis=2) >= 255  # every sample wholly on the mesh
     patches -= patches.mean(axis=3, keepdims=True)
-    norms = np.sqrt(np.einsum("mkspc,mkspc->mks", patches, patches))
-    norms = np.maximum(norms, _FLAT_LEVELS * np.sqrt(p * 3))  # a flat patch correlates weakly
-    ncc = np.einsum("mspc,mkspc->mks", patches[:, 0], patches[:, 1:]) / (norms[:, :1] * norms[:, 1:])
+    norms = np.sqrt(np.einsum("mkspc,mkspc->mksc", patches, patches))  # per channel
+    norms = np.maximum(norms, _FLAT_LEVELS * np.sqrt(p))  # a flat channel correlates weakly
+    ncc = np.einsum("mspc,mkspc->mksc", patches[:, 0], patches[:, 1:]) / (norms[:, :1] * norms[:, 1:])
+    ncc = ncc.mean(axis=3)  # (M, K − 1, S): the channels' NCC averaged
     partner = on_mesh[:, 1:] & on_mesh[:, :1]  # (M, K − 1, S); unchosen slots are never on it
     count = partner.sum(axis=1)
     score = np.where(count > 0, np.sum(ncc * partner, axis=1) / np.maximum(count, 1), -1.0)
@@ -259,6 +268,7 @@ def best_offsets(
     left, right = score[rows, np.maximum(i - 1, 0)], score[rows, np.minimum(i + 1, s - 1)]
     curve = left - 2 * peak + right
     inner = (i > 0) & (i < s - 1) & (curve < 0)
+    inner &= (partners[rows, np.maximum(i - 1, 0)] > 0) & (partners[rows, np.minimum(i + 1, s - 1)] > 0)
     shift = np.where(inner, 0.5 * (left - right) / np.where(inner, curve, -1.0), 0.0)
     step = offsets[1] - offsets[0] if s > 1 else 0.0
     best = offsets[i] + np.clip(shift, -0.5, 0.5) * step
@@ -277,8 +287,8 @@ def smooth_offsets(
 ) -> NDArray[np.float64]:
     """(V,) offsets minimising ``Σ wᵢ (sᵢ − tᵢ)² + λ Σ_edges (sᵢ − sⱼ)² + ε Σ sᵢ²`` (screened
     Laplacian over the mesh's edges, λ = ``smoothing``), by Jacobi-preconditioned conjugate
-    gradients. ε = λ / ``_REACH_EDGES``² lets an offset spread about that many edges from the
-    confident vertices: farther vertices stay where they are."""
+    gradients. ε = max(λ, 10⁻³) / ``_REACH_EDGES``² lets an offset spread about that many edges
+    from the confident vertices: farther vertices stay where they are."""
     n = len(target)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
     adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
@@ -289,6 +299,17 @@ def smooth_offsets(
     pre = sparse.diags(1.0 / diag)
     s, _info = cg(a, weight * target, x0=np.zeros(n), M=pre, rtol=1e-6, maxiter=400)
     return np.asarray(s, np.float64)
+
+
+def boundary_vertices(faces: NDArray[np.integer], n: int) -> NDArray[np.bool_]:
+    """(n,) bool: the vertices on a boundary edge (one used by a single face) of the mesh."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    key, count = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    out = np.zeros(n, bool)
+    once = key[count == 1]
+    out[once // n] = True
+    out[once % n] = True
+    return out
 
 
 def representatives(vertices: NDArray[np.float64], cell: float) -> NDArray[np.intp]:
@@ -312,6 +333,9 @@ def refine_surface(
     (module docstring)."""
     v = np.asarray(vertices, np.float64).copy()
     f = np.asarray(faces, np.int64)
+    if len(views) < 2:  # nothing to compare
+        return v, {"skipped": f"{len(views)} view(s): at least 2 are needed", "views": len(views)}
+    pinned = boundary_vertices(f, len(v))
     offsets = np.arange(-cfg.outward, cfg.inward + 1e-9, cfg.step) * voxel
     g = (np.arange(cfg.patch) - (cfg.patch - 1) / 2) * cfg.spacing * voxel
     grid = np.stack([a.ravel() for a in np.meshgrid(g, g)], axis=1)
@@ -321,7 +345,7 @@ def refine_surface(
         t0 = time.perf_counter()
         normals = vertex_normals(v, f)
         cos, masks, backend = view_cosines(v, f, normals, views, cfg, voxel)
-        layers = [np.dstack([view.image, mask]) for view, mask in zip(views, masks, strict=True)]
+        layers = [np.dstack([view.image, mask]) for view, mask in zip(views, masks, strict=True)]  # (H, W, 4) uint8
         reps = representatives(v, cfg.cell * voxel)
         if len(reps) > cfg.max_scored:  # a fine mesh: coarser cells (a surface's count goes as 1/cell²)
             reps = representatives(v, max(cfg.cell, 1.0) * voxel * np.sqrt(len(reps) / cfg.max_scored))
@@ -335,6 +359,7 @@ def refine_surface(
             idx = reps[part]
             score, partners = offset_scores(v[idx], normals[idx], chosen[part], views, layers, offsets, grid)
             target[idx], weight[idx] = best_offsets(score, partners, offsets, cfg.min_contrast)
+        target[pinned], weight[pinned] = 0.0, _PINNED  # an open rim (the cut on the ground) stays
         t2 = time.perf_counter()
         s = smooth_offsets(target, weight, f, cfg.smoothing)
         s = np.clip(s, offsets[0], offsets[-1])

@@ -43,7 +43,7 @@ class RefineConfig(StageConfig):
     """Offset step, in voxels (the peak is refined between steps by a parabola)."""
 
     patch: int = Field(5, ge=3, le=11)
-    """Patch side, in samples (odd)."""
+    """Patch side, in samples (centred on the point; an even side puts no sample at it)."""
 
     spacing: float = Field(0.6, gt=0.0, le=4.0)
     """Distance between patch samples on the tangent plane, in voxels."""
