@@ -9,8 +9,8 @@
    triangulation, PnP resection, local bundle adjustment).
 4. **Self-calibration**: the focal length searched by the reconstruction cost on the first
    fragment, then refined by every fragment's adjustment; radial distortion only where the data
-   determines it (``sfm/selfcal.py``). The principal point stays at the image centre unless
-   ``refine_principal_point``.
+   determines it, the principal point freed from the image centre only where the adjustment
+   determines it and rejects the centre (``sfm/selfcal.py``).
 5. **Merge** by robust similarities over shared key-frames and points (``sfm/merge.py``). For an
    image set, the key-frames still missing are then registered across the weak links of its match
    graph (``sfm/bridge.py``: PnP, or PnP through provisional points at the depths of their image
@@ -55,7 +55,7 @@ from worker.pipeline.sfm.matching import SiftCache, sift_tracks
 from worker.pipeline.sfm.merge import merge_fragments
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.register import Registration, register_frames
-from worker.pipeline.sfm.selfcal import choose_distortion, search_focal
+from worker.pipeline.sfm.selfcal import choose_distortion, choose_principal_point, search_focal
 from worker.pipeline.sfm.threads import blas_threads
 from worker.pipeline.sfm.tracks import TrackTable, load_track_table
 from worker.pipeline.sfm.triangulate import triangulate_tracks
@@ -505,11 +505,15 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         merged.obs_ok &= table.track >= n_tracked
         merged.drop_weak_points(table)
 
-    refine = frozenset({"f", "pp"} if cfg.refine_principal_point else {"f"})
+    refine = frozenset({"f"})
     with timer.step("global_ba"):
         progress(0.65, "global bundle adjustment")
         triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
         global_adjust(table, merged, refine, gauge, cfg, rounds=1)
+    with timer.step("principal_point"):
+        progress(0.72, "principal point")
+        pp = choose_principal_point(table, merged, cfg.refine_principal_point, width, height, refine, gauge)
+        merged, refine = pp.recon, pp.refine
     with timer.step("distortion"):
         progress(0.75, "radial distortion")
         choice = choose_distortion(table, merged, cfg.distortion, width, height, refine, gauge, ftol=cfg.global_ftol)
@@ -590,7 +594,13 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         "camera": {"model": "RADIAL", "f": f, "cx": cx, "cy": cy, "k1": k1, "k2": k2, "width": width, "height": height},
         "focal_px": f,
         "distortion": {"k1": k1, "k2": k2, "refined": sorted(refine), "note": choice.note},
-        "principal_point": "refined" if cfg.refine_principal_point else "fixed at the image centre",
+        "principal_point": {
+            "refined": "pp" in refine,
+            "cx": cx,
+            "cy": cy,
+            "sd_px": list(pp.sd_px) if pp.sd_px is not None else None,
+            "note": pp.note,
+        },
         "keyframe_adjustment": "matched (SIFT) tracks only; non-key frames then adjusted with the key-frames held"
         if matched_only
         else "all tracks",

@@ -16,8 +16,12 @@ class CalibrateConfig(StageConfig):
     """Radial distortion to estimate: ``auto`` adds k1 (then k2) only where the data determines
     them (bounded, dropped on near-orthographic views); ``none`` keeps a pinhole camera."""
 
-    refine_principal_point: bool = False
-    """Refine the principal point in the final bundle adjustment (default: fixed at the image centre)."""
+    refine_principal_point: bool | Literal["auto"] = "auto"
+    """Refine the principal point (cx, cy) from the global adjustment of the key-frames on:
+    ``false`` holds it at the image centre, ``true`` frees it, ``auto`` frees it only where the
+    data determines it and moves it away from the centre (``sfm/selfcal.py``: its standard deviation
+    from the normal equations at most 0.5 % of the image diagonal, the offset within 10 % of the
+    diagonal, the centre rejected by a χ² test at 0.1 %)."""
 
     max_fragment_keyframes: int = Field(12, ge=3, le=200)
     """Most key-frames in one fragment before the sequence is split."""

@@ -6,11 +6,18 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
+from worker.pipeline.sfm.bundle import (
+    BundleOptions,
+    BundleProblem,
+    IntrinsicsCovariance,
+    bundle_adjust,
+    intrinsics_covariance,
+)
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.tracks import TrackTable
 
@@ -57,33 +64,10 @@ def adjust(
     observations in ``frames``; a point seen by held frames alone is coupled to nothing that moves
     (a local bundle adjustment, as in Mouragnon et al., CVPR 2006), so leaving it out changes the
     moving poses only through the shared damping and stopping test."""
-    sel = None if frames is None else np.fromiter(frames, dtype=np.int64)
-    obs = recon.active_obs(table, sel)
-    tracks = table.track[obs]
-    counts = np.bincount(tracks, minlength=len(recon.has_point))
-    keep = counts[tracks] >= 2
-    if points_of is not None:
-        moving = np.zeros(table.n_frames, bool)
-        moving[np.fromiter(points_of, dtype=np.int64)] = True
-        seen = np.zeros(len(recon.has_point), bool)
-        seen[tracks[moving[table.frame[obs]]]] = True
-        keep &= seen[tracks]
-    obs = obs[keep]
-    if len(obs) == 0:
+    built = _problem(table, recon, frames, fixed_frames, points_of)
+    if built is None:
         return AdjustSummary(0, 0, 0, 0.0, 0.0, 0.0)
-    cam_frames, obs_cam = np.unique(table.frame[obs], return_inverse=True)
-    pt_tracks, obs_pt = np.unique(table.track[obs], return_inverse=True)
-    fixed_set = set(int(f) for f in fixed_frames)
-    fixed = tuple(int(i) for i, f in enumerate(cam_frames) if int(f) in fixed_set)
-    problem = BundleProblem(
-        params=recon.params.copy(),
-        rvecs=recon.rvecs[cam_frames].copy(),
-        tvecs=recon.tvecs[cam_frames].copy(),
-        points=recon.points[pt_tracks].copy(),
-        obs_cam=obs_cam.astype(np.int64),
-        obs_pt=obs_pt.astype(np.int64),
-        obs_xy=table.xy[obs].copy(),
-    )
+    problem, cam_frames, pt_tracks, fixed = built
     options = BundleOptions(
         refine=frozenset(refine),
         fixed_cameras=fixed,
@@ -103,7 +87,7 @@ def adjust(
         "BA %d cams %d pts %d obs refine=%s: rmse %.4f -> %.4f px, %d steps, %.2f s (%s)",
         len(cam_frames),
         len(pt_tracks),
-        len(obs),
+        len(problem.obs_cam),
         sorted(refine),
         result.rmse_before,
         result.rmse_after,
@@ -114,13 +98,81 @@ def adjust(
     return AdjustSummary(
         cameras=len(cam_frames),
         points=len(pt_tracks),
-        observations=len(obs),
+        observations=len(problem.obs_cam),
         rmse_before=float(result.rmse_before),
         rmse_after=float(result.rmse_after),
         time_s=float(result.time_s),
         nfev=int(result.nfev),
         message=str(result.message),
     )
+
+
+class _Built(NamedTuple):
+    problem: BundleProblem
+    cam_frames: NDArray[np.int64]  # (C,) frame of each camera of the problem
+    pt_tracks: NDArray[np.int64]  # (P,) track of each point of the problem
+    fixed: tuple[int, ...]  # held cameras (problem indices)
+
+
+def _problem(
+    table: TrackTable,
+    recon: Reconstruction,
+    frames: Iterable[int] | None,
+    fixed_frames: Iterable[int],
+    points_of: Iterable[int] | None,
+) -> _Built | None:
+    """The bundle problem of :func:`adjust` (its arguments), None without observations."""
+    sel = None if frames is None else np.fromiter(frames, dtype=np.int64)
+    obs = recon.active_obs(table, sel)
+    tracks = table.track[obs]
+    counts = np.bincount(tracks, minlength=len(recon.has_point))
+    keep = counts[tracks] >= 2
+    if points_of is not None:
+        moving = np.zeros(table.n_frames, bool)
+        moving[np.fromiter(points_of, dtype=np.int64)] = True
+        seen = np.zeros(len(recon.has_point), bool)
+        seen[tracks[moving[table.frame[obs]]]] = True
+        keep &= seen[tracks]
+    obs = obs[keep]
+    if len(obs) == 0:
+        return None
+    cam_frames, obs_cam = np.unique(table.frame[obs], return_inverse=True)
+    pt_tracks, obs_pt = np.unique(table.track[obs], return_inverse=True)
+    fixed_set = set(int(f) for f in fixed_frames)
+    fixed = tuple(int(i) for i, f in enumerate(cam_frames) if int(f) in fixed_set)
+    problem = BundleProblem(
+        params=recon.params.copy(),
+        rvecs=recon.rvecs[cam_frames].copy(),
+        tvecs=recon.tvecs[cam_frames].copy(),
+        points=recon.points[pt_tracks].copy(),
+        obs_cam=obs_cam.astype(np.int64),
+        obs_pt=obs_pt.astype(np.int64),
+        obs_xy=table.xy[obs].copy(),
+    )
+    return _Built(problem, cam_frames, pt_tracks, fixed)
+
+
+def intrinsics_uncertainty(
+    table: TrackTable,
+    recon: Reconstruction,
+    refine: frozenset[str],
+    fixed_frames: Iterable[int] = (),
+    loss_scale_px: float = 1.0,
+) -> IntrinsicsCovariance | None:
+    """Marginal covariance of the intrinsics named in ``refine`` at the adjusted ``recon`` (every
+    registered frame, the gauge of :func:`adjust` with ``fixed_frames``; see
+    :func:`~worker.pipeline.sfm.bundle.intrinsics_covariance`); None without observations or when
+    the normal equations are singular."""
+    built = _problem(table, recon, None, fixed_frames, None)
+    if built is None:
+        return None
+    options = BundleOptions(
+        refine=frozenset(refine), fixed_cameras=built.fixed, loss="huber", loss_scale_px=loss_scale_px
+    )
+    try:
+        return intrinsics_covariance(built.problem, options)
+    except ValueError:
+        return None
 
 
 def reject_outliers(

@@ -618,9 +618,10 @@ class _NormalEquations:
         out[self.lay.valid_pad] = d_cc
         return out.reshape(-1, 6)
 
-    def solve(self, lam: float, active: NDArray[np.bool_]) -> NDArray[np.float64] | None:
-        """Damped step ``(H + λ diag H) δ = −g`` with the camera-side entries outside ``active`` held
-        at zero; None when the damped system is not numerically positive definite."""
+    def reduced(self, lam: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The damped reduced camera system ``S = U − W V⁻¹ Wᵀ + λ diag(U)``, (n, n) float64 over
+        the camera side, and the (P, 3, 3) damped point blocks ``V⁻¹``; None when a point block is
+        not numerically positive definite."""
         lay, k, n = self.lay, self.lay.k, self.lay.n_camera_side
         Vd = self.V.copy()
         Vd[~lay.point_observed] = 0.0
@@ -640,6 +641,16 @@ class _NormalEquations:
             S[k:, :k] = s_kc.T
             S[:k, :k] = self.U_kk - np.einsum("pij,plj->il", Tk, self.Wk)
         S[np.diag_indices(n)] += lam * self.D_a
+        return S, Vinv
+
+    def solve(self, lam: float, active: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+        """Damped step ``(H + λ diag H) δ = −g`` with the camera-side entries outside ``active`` held
+        at zero; None when the damped system is not numerically positive definite."""
+        lay, k, n = self.lay, self.lay.k, self.lay.n_camera_side
+        system = self.reduced(lam)
+        if system is None:
+            return None
+        S, Vinv = system
         vg = np.einsum("pij,pj->pi", Vinv, self.g_p)  # V⁻¹ g_p
         w_vg = lay.per_camera(np.einsum("mij,mj->mi", self.Wc, vg[lay.pt])).reshape(-1)[lay.valid_pad]
         rhs = -self.g_a + np.concatenate([np.einsum("pij,pj->i", self.Wk, vg), w_vg])
@@ -858,3 +869,60 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
         success=success,
         message=message,
     )
+
+
+@dataclass(frozen=True)
+class IntrinsicsCovariance:
+    """Marginal uncertainty of the free intrinsics at a bundle-adjusted solution."""
+
+    names: tuple[str, ...]
+    """Name of each free intrinsic (of :data:`INTRINSICS`), in ``covariance`` order."""
+    covariance: NDArray[np.float64]
+    """(k, k) float64 marginal covariance (px², and px² per unit for k1, k2) of those intrinsics,
+    the poses and points eliminated."""
+    sigma_px: float
+    """Estimated standard deviation of one image coordinate (px) that scales it."""
+
+    def sd(self, name: str) -> float:
+        """Standard deviation of the intrinsic ``name`` (``f``, ``cx``, ``cy``, ``k1``, ``k2``)."""
+        i = self.names.index(name)
+        return float(np.sqrt(max(float(self.covariance[i, i]), 0.0)))
+
+
+_COVARIANCE_DAMPING = 1e-9
+"""Relative diagonal loading of the normal equations when they are inverted for a covariance
+(keeps a point seen from two nearly coincident views invertible; far below any real information)."""
+
+
+def intrinsics_covariance(problem: BundleProblem, options: BundleOptions = BundleOptions()) -> IntrinsicsCovariance:
+    """Marginal covariance of the intrinsics freed by ``options.refine`` at ``problem``'s current
+    (adjusted) state, with the gauge of ``options`` (held cameras and scale).
+
+    The Gauss–Newton approximation ``σ² (JᵀWJ)⁻¹`` of the covariance at a least-squares optimum
+    (Hartley & Zisserman, *Multiple View Geometry*, 2nd ed., §5.2.3 and A6.4; Triggs et al. 2000
+    §10), with the robust loss's IRLS weights ``W = ρ'`` and ``σ² = Σ ρ' |e|² / (2M − n)``. The
+    points are eliminated through the reduced camera system ``S`` (Schur complement, as in each
+    solver step); the intrinsics block of ``S⁻¹`` is their marginal covariance, poses and points
+    free. Raises ValueError when nothing is free or the system is singular."""
+    lay = BundleLayout(problem, options)
+    if lay.k == 0:
+        raise ValueError("no free intrinsics: options.refine is empty")
+    lin = lay.linearise(lay.x0)
+    rob = _robust(options.loss, lin.e, float(options.loss_scale_px) ** 2)
+    normal = _NormalEquations(lay, lin, rob)
+    system = normal.reduced(_COVARIANCE_DAMPING)
+    if system is None:
+        raise ValueError("the normal equations are singular at this solution")
+    S = system[0]
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(S), 1e-300))
+    try:
+        factor = scipy.linalg.cho_factor(S * scale[:, None] * scale[None, :], check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError("the reduced camera system is not positive definite") from exc
+    unit = np.zeros((lay.n_camera_side, lay.k))
+    unit[np.arange(lay.k), np.arange(lay.k)] = scale[: lay.k]
+    block = scale[: lay.k, None] * scipy.linalg.cho_solve(factor, unit, check_finite=False)[: lay.k]
+    dof = max(2 * lay.n_obs - lay.n_params, 1)
+    sigma2 = float(np.sum(rob.weight * np.sum(lin.e * lin.e, axis=1))) / dof
+    names = tuple(INTRINSICS[i] for i in lay.free_intrinsics)
+    return IntrinsicsCovariance(names, sigma2 * 0.5 * (block + block.T), float(np.sqrt(sigma2)))

@@ -15,6 +15,16 @@
   ``min_radius_k1`` for k1, ``min_radius_k2`` for k2) and the term must lower the reprojection
   error by a meaningful fraction. On near-orthographic views (``r_max`` ≈ 0.12 for the dino) a free
   k1 just trades against f and drifts, so it is left at zero and the report says why.
+* **Principal point.** Held at the image centre unless the data both determines it and moves it:
+  a trial adjustment frees (cx, cy); its marginal covariance from the normal equations
+  (``sfm/bundle.py`` :func:`~worker.pipeline.sfm.bundle.intrinsics_covariance`) must give a
+  standard deviation of at most ``max_sd`` of the image diagonal on both axes (the views constrain
+  it), the offset from the centre must stay within the bounded prior ``max_offset`` of the diagonal,
+  and the centre must be rejected by a Wald test (Mahalanobis distance² of the offset under that
+  covariance above the χ²₂ quantile ``min_chi2``). Otherwise the centre is kept: on near-orthographic
+  views (dinoRing: σ = (89, 39) px) a shift of the principal point is a rotation of every camera,
+  and a free one drifts to (−48, 369) px for a 0.03 % lower RMSE (rotation error 0.9° → 7°); the
+  temple video, whose frames mix two principal points, gives σ(cx) = 24 px and keeps the centre.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from worker.pipeline.sfm.adjust import adjust
+from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty
 from worker.pipeline.sfm.camera import default_params
 from worker.pipeline.sfm.incremental import GrowOptions, grow
 from worker.pipeline.sfm.reconstruction import Reconstruction
@@ -185,3 +195,87 @@ def choose_distortion(
         accepted.add(term)
         current, base = trial, rmse
     return DistortionChoice(current, refine | accepted, "; ".join(notes))
+
+
+@dataclass
+class PrincipalPointChoice:
+    """Whether the principal point is refined, and why."""
+
+    recon: Reconstruction
+    """The reconstruction: the trial's when the principal point is refined, else the input."""
+    refine: frozenset[str]
+    """Intrinsics refined from now on (with ``pp`` when refined)."""
+    note: str
+    """Why (for the report)."""
+    sd_px: tuple[float, float] | None = None
+    """Standard deviations (px) of cx, cy at the trial, when computed."""
+
+
+CHI2_2_999 = 13.8155
+"""χ² quantile with 2 degrees of freedom at 0.999 (−2 ln 0.001)."""
+
+
+def choose_principal_point(
+    table: TrackTable,
+    recon: Reconstruction,
+    mode: bool | str,
+    width: int,
+    height: int,
+    refine: frozenset[str],
+    gauge: int,
+    max_sd: float = 0.005,
+    max_offset: float = 0.1,
+    min_chi2: float = CHI2_2_999,
+    max_nfev: int = 40,
+    ftol: float = 1e-8,
+) -> PrincipalPointChoice:
+    """Free the principal point of an adjusted reconstruction where ``mode`` (``True``: always,
+    ``False``: never, ``"auto"``: by the rule of the module docstring, ``max_sd`` and
+    ``max_offset`` as fractions of the image diagonal) says so. The trial adjustment holds
+    ``gauge`` and stops after ``max_nfev`` steps or a relative cost decrease below ``ftol``."""
+    if mode is False:
+        return PrincipalPointChoice(recon, refine, "fixed at the image centre (refine_principal_point = false)")
+    free = refine | {"pp"}
+    diagonal = float(np.hypot(width, height))
+    if mode is not True:  # the views must determine it: σ at the current solution, before any trial
+        cov = intrinsics_uncertainty(table, recon, free, [gauge])
+        if cov is None:
+            return PrincipalPointChoice(recon, refine, "kept at the image centre: the normal equations are singular")
+        sd = (cov.sd("cx"), cov.sd("cy"))
+        if max(sd) > max_sd * diagonal:
+            return PrincipalPointChoice(
+                recon,
+                refine,
+                f"kept at the image centre: the views do not determine it (σ = ({sd[0]:.1f}, {sd[1]:.1f}) px > "
+                f"{max_sd:.1%} of the diagonal)",
+                sd,
+            )
+    trial = recon.copy()
+    adjust(table, trial, None, refine=free, fixed_frames=[gauge], max_nfev=max_nfev, ftol=ftol)
+    cx, cy = (float(v) for v in trial.params[1:3])
+    if mode is True:
+        return PrincipalPointChoice(trial, free, f"refined to ({cx:.1f}, {cy:.1f}) (refine_principal_point = true)")
+    offset = trial.params[1:3] - recon.params[1:3]
+    where = f"trial ({cx:.1f}, {cy:.1f}), {float(np.hypot(*offset)):.1f} px from the centre"
+    cov = intrinsics_uncertainty(table, trial, free, [gauge])
+    if cov is None:
+        return PrincipalPointChoice(recon, refine, f"kept at the image centre: {where}, covariance singular")
+    sd = (cov.sd("cx"), cov.sd("cy"))
+    sds = f"σ = ({sd[0]:.1f}, {sd[1]:.1f}) px"
+    if float(np.hypot(*offset)) > max_offset * diagonal:
+        return PrincipalPointChoice(
+            recon,
+            refine,
+            f"kept at the image centre: {where}, outside the prior bound ({max_offset:.0%} of the diagonal)",
+            sd,
+        )
+    i = [cov.names.index("cx"), cov.names.index("cy")]
+    chi2 = float(offset @ np.linalg.solve(cov.covariance[np.ix_(i, i)], offset))
+    if chi2 < min_chi2:
+        return PrincipalPointChoice(
+            recon,
+            refine,
+            f"kept at the image centre: {where}; the centre fits ({sds}, χ² = {chi2:.1f} < {min_chi2:.1f})",
+            sd,
+        )
+    return PrincipalPointChoice(trial, free, f"refined: {where}, {sds}, χ² = {chi2:.1f}", sd)
