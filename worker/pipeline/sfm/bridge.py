@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from worker.pipeline.evaluate import Similarity
 from worker.pipeline.sfm.adjust import adjust, reject_outliers
 from worker.pipeline.sfm.camera import normalise
-from worker.pipeline.sfm.merge import MergeStep, absorb, apply_similarity, merge_fragments
+from worker.pipeline.sfm.merge import MergeStep, absorb, apply_similarity, merge_fragments, scene_depth
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.resection import correspondences, resect
 from worker.pipeline.sfm.tracks import TrackTable
@@ -149,9 +149,10 @@ def bridge_frame(table: TrackTable, recon: Reconstruction, frame: int, opts: Bri
     trial = recon.copy()  # the provisional points only placed the frame: its tracks are triangulated anew
     trial.rvecs[frame], trial.tvecs[frame], trial.registered[frame] = res.rvec, res.tvec, True
     triangulate_tracks(table, trial, table.frame_tracks(frame), opts.min_angle_deg, opts.max_error_px)
-    active = len(trial.active_obs(table, np.asarray([frame])))
-    if active < max(opts.min_observations, opts.min_fraction * candidates):
-        return None
+    obs = trial.active_obs(table, np.asarray([frame]))
+    fitting = int(np.sum(trial.errors(table, obs) <= opts.max_error_px)) if len(obs) else 0
+    if fitting < max(opts.min_observations, opts.min_fraction * candidates):
+        return None  # counted: the frame's observations with a point (old and new) within max_error_px
     return trial
 
 
@@ -257,6 +258,26 @@ def camera_similarity(
     return Similarity(s, R_m.T @ R_g, R_m.T @ (s * frag.tvecs[f] - merged.tvecs[f])), f
 
 
+def camera_merge_step(
+    table: TrackTable, merged: Reconstruction, frag: Reconstruction, index: int, sim: Similarity
+) -> MergeStep:
+    """The :class:`MergeStep` of attaching ``frag`` by ``sim``, measured as the similarity merge
+    measures its own: over the points both have, the share within 5 % of the merged scene depth
+    after ``sim`` (``inliers``) and their median distance as a fraction of it (``residual``; 0
+    with no point in common)."""
+    both = np.flatnonzero(merged.has_point & frag.has_point)
+    depth = scene_depth(merged, table)
+    d = np.linalg.norm(merged.points[both] - sim.apply(frag.points[both]), axis=1) / depth
+    return MergeStep(
+        fragment=index,
+        shared_frames=int((merged.registered & frag.registered).sum()),
+        shared_points=len(both),
+        inliers=int(np.sum(d <= 0.05)),
+        scale=sim.scale,
+        residual=float(np.median(d)) if len(d) else 0.0,
+    )
+
+
 def merge_by_cameras(
     table: TrackTable, grown: Sequence[Reconstruction]
 ) -> tuple[Reconstruction | None, list[MergeStep], list[int]]:
@@ -275,9 +296,8 @@ def merge_by_cameras(
             if found is None:
                 continue
             sim, _ = found
-            shared = int((merged.registered & grown[i].registered).sum())
+            steps.append(camera_merge_step(table, merged, grown[i], i, sim))
             absorb(merged, apply_similarity(grown[i], sim))
-            steps.append(MergeStep(i, shared, 0, 1, sim.scale, 0.0))
             left.remove(i)
             attached = True
     return merged, steps, left
