@@ -176,3 +176,29 @@ def test_registry_order_and_progress() -> None:
     for stage in STAGES:  # every stage's inputs come from the job's input or an earlier stage
         earlier = {"input"} | {o for s in STAGES[: STAGES.index(stage)] for o in s.outputs}
         assert set(stage.inputs) <= earlier, stage.name
+
+
+def test_the_api_process_imports_no_heavy_module() -> None:
+    """The API must start without cv2, pycolmap, moderngl or scipy's solvers: heavy imports stay
+    inside the worker's stage modules (docs/architecture.md). A child process blocks them and
+    builds the app, its routers and the OpenAPI schema."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+BLOCKED = ("cv2", "pycolmap", "moderngl", "trimesh", "worker.pipeline.refine", "worker.pipeline.mesh")
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED or name in BLOCKED:
+            raise ImportError(f"blocked heavy import: {name}")
+        return None
+sys.meta_path.insert(0, Block())
+from backend.app import create_app
+app = create_app()
+app.openapi()
+print(sorted(m for m in BLOCKED if m in sys.modules))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[]"
