@@ -102,9 +102,13 @@ def _gric_h_minus_f(table: TrackTable, a: int, b: int, sigma: float) -> float:
     return pair_gric(table.xy[ia], table.xy[ib], sigma) if len(ia) else -np.inf
 
 
-def _keyframe(table: TrackTable, k: int, j: int, reason: str, shared: int, disp: float, sigma: float) -> Keyframe:
-    """Key-frame ``j`` chosen after ``k`` for ``reason``, with its GRIC difference for the report."""
-    return Keyframe(j, reason, shared, _gric_h_minus_f(table, k, j, sigma), disp)
+def _keyframe(
+    table: TrackTable, k: int, j: int, reason: str, shared: int, disp: float, sigma: float, known: dict[int, float]
+) -> Keyframe:
+    """Key-frame ``j`` chosen after ``k`` for ``reason``, with its GRIC difference for the report
+    (from ``known``, frame → GRIC(H) − GRIC(F) against ``k`` already fitted, where it is there)."""
+    dg = known[j] if j in known else _gric_h_minus_f(table, k, j, sigma)
+    return Keyframe(j, reason, shared, dg, disp)
 
 
 def select_keyframes(
@@ -122,33 +126,36 @@ def select_keyframes(
         n_k = int(table.obs_per_frame[k])
         need = max(opts.min_shared, int(np.ceil(opts.min_shared_ratio * n_k)))
         last_ok: tuple[int, int, float] | None = None  # (frame, shared, disparity)
+        fitted: dict[int, float] = {}  # frame → GRIC(H) − GRIC(F) against k, where computed
         chosen: Keyframe | None = None
         j = k + 1
         while j < table.n_frames:
             shared, disp = _shared_disparity(table, k, j)
             if shared < need:
                 if last_ok is not None:
-                    chosen = _keyframe(table, k, last_ok[0], "continuity", last_ok[1], last_ok[2], opts.sigma_px)
+                    chosen = _keyframe(
+                        table, k, last_ok[0], "continuity", last_ok[1], last_ok[2], opts.sigma_px, fitted
+                    )
                 elif shared >= 8:
-                    chosen = _keyframe(table, k, j, "continuity", shared, disp, opts.sigma_px)
+                    chosen = _keyframe(table, k, j, "continuity", shared, disp, opts.sigma_px, fitted)
                 else:  # the chain breaks: the next frame with tracks starts a new segment
                     nxt = next((f for f in frames if f > k), None)
                     chosen = Keyframe(nxt, "segment start", 0, 0.0, 0.0) if nxt is not None else None
                 break
             # the GRIC fits (two RANSACs) only where the disparity test passes: the same choice
             if disp >= opts.min_disparity * diagonal_px:
-                dg = _gric_h_minus_f(table, k, j, opts.sigma_px)
+                dg = fitted[j] = _gric_h_minus_f(table, k, j, opts.sigma_px)
                 if dg > 0:
                     chosen = Keyframe(j, "parallax", shared, dg, disp)
                     break
             if j - k >= opts.max_gap:
-                chosen = _keyframe(table, k, j, "max_gap", shared, disp, opts.sigma_px)
+                chosen = _keyframe(table, k, j, "max_gap", shared, disp, opts.sigma_px, fitted)
                 break
             last_ok = (j, shared, disp)
             j += 1
         if chosen is None:
             if last_ok is not None and last_ok[0] != k:  # the sequence ended: keep its last frame
-                out.append(_keyframe(table, k, last_ok[0], "end", last_ok[1], last_ok[2], opts.sigma_px))
+                out.append(_keyframe(table, k, last_ok[0], "end", last_ok[1], last_ok[2], opts.sigma_px, fitted))
             break
         out.append(chosen)
         k = chosen.frame
