@@ -37,7 +37,7 @@ class RefineConfig(StageConfig):
     outward: float = Field(4.0, ge=0.0, le=20.0)
     """Farthest offset searched out of the solid, in voxels. A range much deeper than it is
     wide biases the vertices whose scores are flat (a random peak) inward: synthetic_stele, true
-    cameras, F-score at 2 % 86.2 % with 1 outward / 5 inward, 88.0 % with 4 / 6."""
+    cameras, F-score at 2 % 89.1 % with 1 outward / 5 inward, 90.1 % with 4 / 6."""
 
     step: float = Field(0.75, gt=0.0, le=4.0)
     """Offset step, in voxels (the peak is refined between steps by a parabola)."""
@@ -58,7 +58,8 @@ class RefineConfig(StageConfig):
     """Neighbouring pixels of a view's depth map whose depths differ by more than this many
     voxels make an inner occluding edge (one part of the mesh in front of another). The carved
     surface's own voxel steps jump by up to ~12 voxels at grazing angles (synthetic_stele: 99th
-    percentile 12.6): F-score at 2 % 86.8 % with 4, 89.9 % with 10, 90.2 % with 16."""
+    percentile 12.6): F-score at 2 % 86.9 % with 4, 89.9 % with 10, 90.1 % with 12, 90.3 % with
+    16 (the tests' smooth two-sphere scene moves a little more with larger values)."""
 
     min_contrast: float = Field(0.15, ge=0.0, le=2.0)
     """A vertex's score curve must peak at least this much above its median to count at all
@@ -68,7 +69,8 @@ class RefineConfig(StageConfig):
 
     cell: float = Field(1.0, ge=0.0, le=8.0)
     """Scores are computed for one vertex per cube of this many voxels (the rest follow through
-    the smoothing); 0 scores every vertex."""
+    the smoothing); 0 scores every vertex (up to ``max_scored``). synthetic_stele: F-score at 2 %
+    90.1 % with 1 (95 k vertices scored, refinement 13 s), 89.4 % with 2 (27 k, 5 s)."""
 
     max_scored: int = Field(120_000, ge=1000)
     """At most about this many vertices are scored: a finer mesh gets coarser cells (the time
@@ -80,7 +82,7 @@ class RefineConfig(StageConfig):
     iterations: int = Field(1, ge=1, le=10)
     """Search-and-move passes (visibility is recomputed between them). A second pass moves the
     vertices that the first put right on by another voxel, inward (synthetic_stele: F-score at 2 %
-    88.0 % after one pass, 84.9 % after two)."""
+    90.1 % after one pass, 87.9 % after two)."""
 
     depth_faces: int = Field(30_000, ge=0)
     """Visibility depth maps are rendered from a vertex-clustered proxy of about this many faces
