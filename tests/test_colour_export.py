@@ -21,11 +21,14 @@ from worker.pipeline import colour, export, mesh
 from worker.pipeline.colmap_io import Model, Point3D, write_text
 from worker.pipeline.configs.colour import ColourConfig
 from worker.pipeline.configs.export import ExportConfig
-from worker.pipeline.configs.mesh import MeshConfig
+from worker.pipeline.configs.mesh import MeshConfig, RefineConfig
 from worker.pipeline.provenance import record_stage
 from worker.pipeline.runner import StageError
 
 VOXEL = 0.025
+MESH = MeshConfig(refine=RefineConfig(enabled="off"))
+"""The mesh options of the workspace: the exact SurfaceNet (these tests colour and export; the
+refinement is tested in test_refine.py)."""
 LO = np.array([-0.9, -0.9, -0.9])
 SHAPE = (96, 84, 74)
 VIEWS = 12
@@ -65,8 +68,8 @@ def _workspace(root: Path, gains: np.ndarray | None) -> Path:
     world[:3, 3] = LO
     (root / "carve").mkdir()
     np.savez(root / "carve" / "volume.npz", occupancy=TWO_SPHERES.occupancy(LO, VOXEL, SHAPE), world_from_voxel=world)
-    report = mesh.run(root, root, MeshConfig(), _noop)
-    record_stage(root, "mesh", {"config": MeshConfig().model_dump(mode="json"), **report})
+    report = mesh.run(root, root, MESH, _noop)
+    record_stage(root, "mesh", {"config": MESH.model_dump(mode="json"), **report})
     return root
 
 
@@ -259,7 +262,7 @@ def test_glb_reads_back_with_linear_colours_and_provenance(exported: tuple[Path,
         colors, contributors = z["colors"], z["contributors"]
     data = (root / "mesh" / "mesh.glb").read_bytes()
     doc, blob = _glb_json(data)
-    assert doc["asset"]["extras"]["provenance"]["options"]["mesh"] == MeshConfig().model_dump(mode="json")
+    assert doc["asset"]["extras"]["provenance"]["options"]["mesh"] == MESH.model_dump(mode="json")
     prim = doc["meshes"][0]["primitives"][0]
     assert {"POSITION", "NORMAL", "COLOR_0", "_CONTRIBUTORS_0", "_CONTRIB_WEIGHTS_0"} <= set(prim["attributes"])
     acc = doc["accessors"][prim["attributes"]["_CONTRIBUTORS_0"]]
