@@ -26,6 +26,7 @@ from worker.pipeline.colmap_io import CameraModel, ImagePose, Model, write_text
 from worker.pipeline.configs.carve import CarveConfig
 from worker.pipeline.inputs import import_source
 from worker.pipeline.runner import StageError, run_stage
+from worker.pipeline.stage_io import read_calibration, read_frames
 from worker.pipeline.workspace import Workspace
 
 RADIUS = 0.5
@@ -389,8 +390,8 @@ def test_dino_sparse_ring_silhouettes(datasets: Path, tmp_path: Path) -> None:
     report, vol = run_carve(root, CarveConfig(box_min=lo, box_max=hi, resolution=64, views=16))
     assert report["silhouette"]["used"] is True
     grid = Grid(vol["box_min"], float(vol["voxel_size"]), tuple(int(d) for d in vol["occupancy"].shape))  # type: ignore[arg-type]
-    index = carve.read_frames(root)
-    posed = carve.posed_views(index, carve.read_calibration(root), np.ones((len(index["frames"]), 3)))
+    index = read_frames(root)
+    posed = carve.posed_views(index, read_calibration(root), np.ones((len(index["frames"]), 3)))
     scores = silhouette_scores(
         vol["occupancy"].astype(np.uint8), grid, posed, carve.load_images(root, index, posed), EVAL_THRESHOLD
     )

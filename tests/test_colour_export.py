@@ -24,6 +24,7 @@ from worker.pipeline.configs.export import ExportConfig
 from worker.pipeline.configs.mesh import MeshConfig, RefineConfig
 from worker.pipeline.provenance import record_stage
 from worker.pipeline.runner import StageError
+from worker.pipeline.stage_io import read_calibration
 
 VOXEL = 0.025
 MESH = MeshConfig(refine=RefineConfig(enabled="off"))
@@ -150,7 +151,7 @@ def test_gl_depth_maps_match_the_reference_rasteriser(plain: Path) -> None:
     v, f, n = s["vertices"], s["faces"], s["normals"]
     views = colour.select_views(
         json.loads((plain / "frames" / "index.json").read_text())["frames"],
-        colour.read_model(plain / "calibration"),
+        read_calibration(plain),
         4,
         {},
         plain / "frames",

@@ -59,6 +59,7 @@ from worker.pipeline.configs.mesh import MeshConfig
 from worker.pipeline.inputs import import_source
 from worker.pipeline.registry import STAGE_NAMES
 from worker.pipeline.runner import StageError, run_stage
+from worker.pipeline.stage_io import read_calibration, read_frames
 from worker.pipeline.workspace import Workspace, read_json
 
 STELE_RESOLUTION = 160
@@ -126,8 +127,8 @@ def fitted_box(
 def posed_frames(root: Path) -> tuple[list[CarveView], list[NDArray[np.uint8]]]:
     """Every frame of the workspace ``root`` with a pose in ``calibration/`` (world frame, unit
     gains) and its (H, W, 3) uint8 BGR image."""
-    index = carve.read_frames(root)
-    views = carve.posed_views(index, carve.read_calibration(root), np.ones((len(index["frames"]), 3)))
+    index = read_frames(root)
+    views = carve.posed_views(index, read_calibration(root), np.ones((len(index["frames"]), 3)))
     return views, carve.load_images(root, index, views)
 
 
@@ -298,7 +299,7 @@ def own_camera_case(datasets: Path, name: str) -> list[dict[str, Any]]:
                 case["silhouette"] = {k: report["silhouette"].get(k) for k in ("mode", "dark_background", "used")}
             elif stage == "mesh":
                 case["faces"] = report["faces"]
-        case["frames"] = len(carve.read_frames(root)["frames"])
+        case["frames"] = len(read_frames(root)["frames"])
         if "error" not in case:
             case["registered_in_model"] = len(read_model(root / "calibration").images)
             case |= measure(root, root, per_frame=True)

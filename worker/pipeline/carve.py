@@ -62,9 +62,10 @@ from worker.pipeline.carving.volume import (
     grid_for_box,
     object_points,
 )
-from worker.pipeline.colmap_io import Model, read_text
+from worker.pipeline.colmap_io import Model
 from worker.pipeline.configs.carve import CarveConfig
 from worker.pipeline.runner import StageError
+from worker.pipeline.stage_io import read_calibration, read_frames
 from worker.pipeline.workspace import read_json
 
 DARK_CHECK_FRAMES = 8
@@ -107,26 +108,6 @@ def kernel_params(cfg: CarveConfig, hull: bool = True, threshold: float = 255.0)
 
 # --------------------------------------------------------------------------------------------
 # inputs
-
-
-def read_frames(root: Path) -> dict[str, Any]:
-    """``frames/index.json``; ``StageError`` when missing."""
-    path = root / "frames" / "index.json"
-    if not path.is_file():
-        raise StageError(f"no frames: {path} is missing (run the ingest stage first)")
-    index: dict[str, Any] = read_json(path)
-    return index
-
-
-def read_calibration(root: Path) -> Model:
-    """The calibration model; ``StageError`` when missing or unreadable."""
-    folder = root / "calibration"
-    if not (folder / "images.txt").is_file():
-        raise StageError(f"no calibration: {folder}/images.txt is missing (calibrate or import cameras first)")
-    try:
-        return read_text(folder)
-    except (OSError, ValueError) as exc:
-        raise StageError(f"cannot read the calibration in {folder}: {exc}") from exc
 
 
 def read_gains(root: Path, n_frames: int) -> tuple[NDArray[np.float64], bool]:

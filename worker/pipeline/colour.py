@@ -50,11 +50,13 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from worker.pipeline.colmap_io import CameraModel, ImagePose, Model, read_model
+from worker.pipeline.colmap_io import CameraModel, ImagePose, Model
 from worker.pipeline.colour_np import NumpySampler
 from worker.pipeline.configs.colour import ColourConfig
+from worker.pipeline.mesh import face_edges
 from worker.pipeline.registry import ProgressFn
 from worker.pipeline.runner import StageError
+from worker.pipeline.stage_io import read_calibration, read_frames
 from worker.pipeline.workspace import read_json
 
 SURFACE_FILE = Path("surface") / "surface.npz"
@@ -298,7 +300,7 @@ def grow_colours(
     as the closed underside of an object on the ground) takes the colour of the nearest coloured
     vertex in space. Returns the colours and the number filled."""
     n = len(bgr)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = face_edges(faces)
     out = bgr.copy()
     known = ~np.isnan(out[:, 0])
     start = int(np.sum(~known))
@@ -350,16 +352,8 @@ def run(root: Path, out: Path, cfg: ColourConfig, progress: ProgressFn) -> dict[
         voxel = float(z["voxel_size"]) if "voxel_size" in z.files else _median_edge(vertices, faces)
     if len(vertices) == 0 or len(faces) == 0:
         raise StageError(f"{SURFACE_FILE} holds an empty mesh")
-    try:
-        model = read_model(root / "calibration")
-    except ValueError as e:
-        raise StageError(f"calibration/: {e}") from e
-    index_path = root / "frames" / "index.json"
-    if not index_path.is_file():
-        raise StageError("no frames/index.json (run the ingest stage first)")
-    frames = read_json(index_path)["frames"]
     gains = load_gains(root / GAINS_FILE) if cfg.use_exposure else {}
-    views = select_views(frames, model, cfg.frames, gains, root / "frames")
+    views = select_views(read_frames(root)["frames"], read_calibration(root), cfg.frames, gains, root / "frames")
     progress(0.02, f"colouring {len(vertices)} vertices from {len(views)} views")
     result = colour_vertices(vertices, normals, faces, views, cfg, voxel, lambda f, m: progress(0.02 + 0.93 * f, m))
     (out / COLOUR_FILE).parent.mkdir(parents=True, exist_ok=True)

@@ -37,11 +37,12 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from worker.pipeline.colmap_io import Model, from_pycolmap, read_model, write_text
+from worker.pipeline.colmap_io import Model, from_pycolmap, write_text
 from worker.pipeline.configs.crosscheck import CrosscheckConfig
 from worker.pipeline.evaluate import compare_poses, poses_by_name
 from worker.pipeline.registry import ProgressFn
 from worker.pipeline.runner import StageError
+from worker.pipeline.stage_io import read_calibration, read_frames
 from worker.pipeline.workspace import read_json, write_json_atomic
 
 MIN_KEYPOINTS = 100
@@ -330,14 +331,8 @@ def run(root: Path, out: Path, cfg: CrosscheckConfig, progress: ProgressFn) -> d
         write_json_atomic(folder / "comparison.json", report)
         return report
     progress(0.0, "reading the calibration")
-    index_path = root / "frames" / "index.json"
-    if not index_path.is_file():
-        raise StageError("no frames/index.json: run the ingest stage first")
-    frames = read_json(index_path)["frames"]
-    try:
-        ours = read_model(root / "calibration")
-    except ValueError as e:
-        raise StageError(f"cannot read our calibration: {e}") from e
+    frames = read_frames(root)["frames"]
+    ours = read_calibration(root)
     calib_path = root / "reports" / "calibrate.json"
     calib_report = read_json(calib_path) if calib_path.is_file() else None
     keyframes, source = select_keyframes(frames, calib_report, cfg)

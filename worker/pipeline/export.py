@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.colmap_io import Model, read_model
+from worker.pipeline.colmap_io import Model
 from worker.pipeline.configs.export import ExportConfig
 from worker.pipeline.registry import ProgressFn
 from worker.pipeline.runner import StageError
+from worker.pipeline.stage_io import read_calibration
 from worker.pipeline.workspace import read_json
 
 SURFACE_FILE = Path("surface") / "surface.npz"
@@ -386,10 +387,7 @@ def run(root: Path, out: Path, cfg: ExportConfig, progress: ProgressFn) -> dict[
     """Write the files of the module docstring under ``out``."""
     t0 = time.perf_counter()
     mesh = load_mesh(root)
-    try:
-        model = read_model(root / "calibration")
-    except ValueError as e:
-        raise StageError(f"calibration/: {e}") from e
+    model = read_calibration(root)
     frames = read_json(root / "frames" / "index.json")["frames"] if (root / "frames" / "index.json").is_file() else []
     provenance = read_json(root / "provenance.json") if (root / "provenance.json").is_file() else None
     extras: dict[str, Any] = {"provenance": provenance} if provenance is not None else {}

@@ -331,11 +331,17 @@ def vertex_normals(vertices: NDArray[np.float64], faces: NDArray[np.integer]) ->
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
+def face_edges(faces: NDArray[np.integer]) -> NDArray[np.int64]:
+    """(3 F, 2) int64 directed edges of the (F, 3) triangles, in face order: all first edges
+    (v0 → v1), then all second (v1 → v2), then all third (v2 → v0)."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+
+
 def topology(faces: NDArray[np.integer], n_vertices: int) -> dict[str, Any]:
     """Edge counts of a triangle mesh: ``edges``, ``boundary_edges`` (used by one face),
     ``nonmanifold_edges`` (by more than two), ``misoriented_edges`` (an interior edge whose two
     faces run it the same way), ``euler`` (V − E + F over the used vertices), ``closed_manifold``."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    e = face_edges(faces)
     key = np.minimum(e[:, 0], e[:, 1]) * n_vertices + np.maximum(e[:, 0], e[:, 1])
     forward = e[:, 0] < e[:, 1]
     uniq, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)

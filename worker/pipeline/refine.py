@@ -47,13 +47,12 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.sparse.linalg import cg
 
-from worker.pipeline.colmap_io import CameraModel, ImagePose, read_model
+from worker.pipeline.colmap_io import CameraModel, ImagePose
 from worker.pipeline.colour import depth_proxy, make_sampler, read_frame, select_views
 from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import RefineConfig
-from worker.pipeline.mesh import vertex_normals
-from worker.pipeline.runner import StageError
-from worker.pipeline.workspace import read_json
+from worker.pipeline.mesh import face_edges, vertex_normals
+from worker.pipeline.stage_io import read_calibration, read_frames
 
 _MAP_WIDTH = 1024
 """cv2.remap takes maps under 32,767 rows and columns: samples go in rows of this many."""
@@ -82,14 +81,9 @@ class RefineView:
 def workspace_views(root: Path, count: int) -> list[RefineView] | None:
     """``count`` registered frames of the job workspace ``root``, evenly spread (as the colour
     stage picks them), with their cameras; ``None`` when it has no ``calibration/`` or frames."""
-    index = root / "frames" / "index.json"
-    if not (root / "calibration").is_dir() or not index.is_file():
+    if not (root / "calibration").is_dir() or not (root / "frames" / "index.json").is_file():
         return None
-    try:
-        model = read_model(root / "calibration")
-    except ValueError as e:
-        raise StageError(f"calibration/: {e}") from e
-    views = select_views(read_json(index)["frames"], model, count, {}, root / "frames")
+    views = select_views(read_frames(root)["frames"], read_calibration(root), count, {}, root / "frames")
     with ThreadPoolExecutor(max_workers=2) as pool:
         images = list(pool.map(read_frame, views))
     return [RefineView(v.camera, v.pose, img) for v, img in zip(views, images, strict=True)]
@@ -290,7 +284,7 @@ def smooth_offsets(
     gradients. ε = max(λ, 10⁻³) / ``_REACH_EDGES``² lets an offset spread about that many edges
     from the confident vertices: farther vertices stay where they are."""
     n = len(target)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    e = face_edges(faces)
     adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
     adj = ((adj + adj.T) > 0).astype(np.float64)
     laplacian = sparse.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
@@ -303,7 +297,7 @@ def smooth_offsets(
 
 def boundary_vertices(faces: NDArray[np.integer], n: int) -> NDArray[np.bool_]:
     """(n,) bool: the vertices on a boundary edge (one used by a single face) of the mesh."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    e = np.sort(face_edges(faces), axis=1)
     key, count = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
     out = np.zeros(n, bool)
     once = key[count == 1]
@@ -359,6 +353,7 @@ def refine_surface(
             idx = reps[part]
             score, partners = offset_scores(v[idx], normals[idx], chosen[part], views, layers, offsets, grid)
             target[idx], weight[idx] = best_offsets(score, partners, offsets, cfg.min_contrast)
+        confident = float(np.mean(weight[reps] > 0.1))
         target[pinned], weight[pinned] = 0.0, _PINNED  # an open rim (the cut on the ground) stays
         t2 = time.perf_counter()
         s = smooth_offsets(target, weight, f, cfg.smoothing)
@@ -369,7 +364,7 @@ def refine_surface(
             {
                 "backend": backend,
                 "scored_vertices": len(reps),
-                "confident_share": round(float(np.mean(weight[reps] > 0.1)), 4),
+                "confident_share": round(confident, 4),
                 "median_offset_voxels": round(float(np.median(s)) / voxel, 4),
                 "p90_abs_offset_voxels": round(float(np.percentile(np.abs(s), 90)) / voxel, 4),
                 "time_s": {
