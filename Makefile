@@ -7,7 +7,7 @@ APT_PACKAGES := python3-venv redis-server chromium nodejs npm libegl1 libgl1-mes
 PORT ?= 8000
 DATA ?= data
 
-.PHONY: setup apt python frontend run worker test lint typecheck pytest bench clean
+.PHONY: setup apt python frontend run worker test lint typecheck pytest bench device-carve clean
 
 setup: apt python frontend
 
@@ -65,6 +65,10 @@ bench: setup
 	$(BIN)/python -m worker.bench_pipeline --out bench/pipeline.json
 	$(BIN)/python -m worker.bench_load --out bench/load.json
 	$(BIN)/python frontend/e2e/bench_viewer.py --out bench/viewer.json
+
+# the carve speed case packed for a GPU machine (docs/stages.md, "On a GPU machine")
+device-carve: setup
+	bash tools/device_carve/prepare.sh
 
 clean:
 	rm -rf $(VENV) frontend/node_modules frontend/dist .mypy_cache .ruff_cache .pytest_cache
