@@ -10,7 +10,7 @@ import pytest
 
 from worker.pipeline import mesh
 from worker.pipeline.configs.mesh import MeshConfig
-from worker.pipeline.mesh import cluster_decimate, surface_net, topology, vertex_normals
+from worker.pipeline.mesh import cluster_decimate, open_volume, surface_net, topology, vertex_normals
 from worker.pipeline.runner import StageError
 
 CENTRE = np.array([23.5, 23.2, 22.9])
@@ -96,7 +96,7 @@ def test_stage_maps_to_world_drops_specks_and_decimates(tmp_path: Path) -> None:
     world = np.diag([voxel, voxel, voxel, 1.0])
     world[:3, 3] = origin
     _write_volume(tmp_path, occ, world)
-    report = mesh.run(tmp_path, tmp_path, MeshConfig(max_faces=3000), _noop)
+    report = mesh.run(tmp_path, tmp_path, MeshConfig(max_faces=3000, opening=0), _noop)
     with np.load(tmp_path / "surface" / "surface.npz") as z:
         v, f, n = z["vertices"], z["faces"], z["normals"]
         assert float(z["voxel_size"]) == pytest.approx(report["voxel_size"])
@@ -142,3 +142,55 @@ def test_open_floor_drops_only_the_cap_on_the_floor() -> None:
     floating = np.zeros((12, 12, 12), bool)
     floating[3:9, 3:9, 2:8] = True  # not on the floor: nothing to open
     assert mesh.open_floor(surface_net(floating))[1] == 0
+
+
+def test_opening_removes_what_is_too_thin_and_keeps_the_rest() -> None:
+    occ = _sphere()
+    occ[23, 23, 42:48] = True  # a spike one voxel wide out of the top of the sphere
+    occ[2:11, 2:11, 2:11] = True  # a block of 9³: the radius-2 octahedron fits in it
+    occ[40:47, 2:5, 2:5] = True  # a bar 3 voxels thick: it does not
+    opened, removed = open_volume(occ, 2)
+    assert not opened[23, 23, 43:48].any() and not opened[40:47, 2:5, 2:5].any()
+    assert opened[4:9, 4:9, 2:11].all() and opened[2:11, 4:9, 4:9].all()  # but near the edges
+    assert not opened[2, 2, 2:11].any()  # a right-angled edge is rounded off
+    assert not (opened & ~occ).any()  # an opening never adds
+    assert removed == int(occ.sum() - opened.sum())
+    sphere = _sphere()
+    assert (sphere & ~opened).sum() < 0.01 * sphere.sum()  # the sphere keeps its shape
+    again, removed_again = open_volume(opened, 2)
+    assert np.array_equal(again, opened) and removed_again == 0  # idempotent
+    assert open_volume(occ, 0) == (occ, 0)
+
+
+def test_opening_does_not_eat_a_solid_from_where_the_box_cuts_it() -> None:
+    occ = np.zeros((20, 20, 20), bool)
+    occ[:, :, :3] = True  # a floor 3 voxels thick, cut by the box's sides and bottom
+    occ[8:12, 8:12, 3:15] = True  # a post 4 voxels wide on it
+    opened, _ = open_volume(occ, 2)
+    assert opened[:, :, :3].all()  # the edge padding continues it beyond the box
+    assert not opened[8:12, 8:12, 6:15].any()  # the post is too thin for radius 2
+    thin = np.zeros((9, 9, 9), bool)
+    thin[4, 4, 2:7] = True
+    assert open_volume(thin, 1) == (thin, 0)  # all of it too thin: kept rather than emptied
+
+
+def test_opening_auto_depends_on_how_the_volume_was_carved(tmp_path: Path) -> None:
+    assert MeshConfig().opening_radius(silhouette_carved=False) == 2
+    assert MeshConfig().opening_radius(silhouette_carved=True) == 0
+    assert MeshConfig(opening=1).opening_radius(silhouette_carved=True) == 1
+    with pytest.raises(ValueError, match="opening"):
+        MeshConfig(opening=9)
+    occ = _sphere()
+    occ[23, 23, 42:48] = True
+    _write_volume(tmp_path, occ, np.eye(4))
+    report = mesh.run(tmp_path, tmp_path, MeshConfig(), _noop)
+    assert report["opening"] == {"radius": 2, "voxels_removed": report["opening"]["voxels_removed"]}
+    assert report["opening"]["voxels_removed"] >= 6 and report["dropped_components"] == 0
+    np.savez(
+        tmp_path / "carve" / "volume.npz",
+        occupancy=occ.astype(np.uint8),
+        world_from_voxel=np.eye(4),
+        silhouette_carved=True,
+    )
+    report = mesh.run(tmp_path, tmp_path, MeshConfig(refine={"enabled": "off"}), _noop)
+    assert report["opening"] == {"radius": 0, "voxels_removed": 0}

@@ -4,8 +4,9 @@ from Binary Segmented Data", MICCAI 1998), as in Sainz et al. 2003 §2.3.
 
 Method (all steps vectorised over the whole grid; no Python loop over voxels):
 
-1. Clean-up: solid components (6-connected) smaller than ``min_component_fraction`` of the
-   largest are dropped; the volume is then made *well-composed* (Latecki, "3D well-composed
+1. Clean-up: a morphological opening of radius ``opening`` removes the solid parts too narrow
+   for it (colour carving's lumps of air; :func:`open_volume`), then solid components
+   (6-connected) smaller than ``min_component_fraction`` of the largest are dropped; the volume is then made *well-composed* (Latecki, "3D well-composed
    pictures", 1997) by filling the fewest voxels that remove the critical configurations — two
    solid voxels (or two empty ones) that touch only along an edge or at a corner. A well-composed
    solid has a 2-manifold boundary, so the net below is a closed manifold.
@@ -83,6 +84,28 @@ class SurfaceNet:
 
 # --------------------------------------------------------------------------------------------
 # volume clean-up
+
+
+def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_], int]:
+    """Morphological opening (Serra, "Image analysis and mathematical morphology", 1982): erosion
+    then dilation by the 6-connected octahedron of ``radius`` voxels: the union of the octahedra
+    that fit inside the solid. Removes the parts in which it does not fit (narrower than
+    ``2 · radius + 1`` voxels) and rounds convex edges and corners to its shape (at radius 2 a
+    right-angled edge loses the 3 voxels of its cross-section nearest the edge); never adds a
+    voxel, and opening twice changes nothing. Beyond the grid the volume
+    continues as at its border (edge padding), so a solid cut by the box — an object's foot on
+    the box floor — is not eaten from the cut. Returns the opened (X, Y, Z) bool volume and the
+    number of voxels removed (the volume unchanged, 0, when the opening would leave nothing)."""
+    if radius <= 0 or not occ.any():
+        return occ, 0
+    padded = np.pad(occ, radius, mode="edge")
+    cross = ndimage.generate_binary_structure(3, 1)
+    opened = ndimage.binary_opening(padded, cross, iterations=radius)
+    inner = tuple(slice(radius, -radius) for _ in range(3))
+    out = np.asarray(opened[inner] & occ, dtype=bool)
+    if not out.any():  # all of it thinner than the octahedron: better the lumps than nothing
+        return occ, 0
+    return out, int(occ.sum() - out.sum())
 
 
 def drop_small_components(occ: NDArray[np.bool_], fraction: float) -> tuple[NDArray[np.bool_], int, int]:
@@ -565,6 +588,8 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     volume = _load_volume(root)
     occ, world, voxel, on_ground = volume.occupancy, volume.world_from_voxel, volume.voxel_size, volume.on_ground
     progress(0.05, f"volume {occ.shape[0]}×{occ.shape[1]}×{occ.shape[2]}, {int(occ.sum())} solid voxels")
+    radius = cfg.opening_radius(volume.silhouette_carved)
+    occ, opened_voxels = open_volume(occ, radius)
     occ, dropped_components, dropped_voxels = drop_small_components(occ, cfg.min_component_fraction)
     t1 = time.perf_counter()
     progress(0.3, "building and relaxing the surface net")
@@ -602,6 +627,7 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     return {
         "volume_shape": list(occ.shape),
         "solid_voxels": int(occ.sum()),
+        "opening": {"radius": radius, "voxels_removed": opened_voxels},
         "dropped_components": dropped_components,
         "dropped_voxels": dropped_voxels,
         "well_composed_added_voxels": net.added_voxels,

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from worker.pipeline.configs.base import StageConfig
+
+AUTO_OPENING = 2
+"""The opening radius (voxels) ``auto`` takes for a volume carved by the colour test alone."""
 
 
 class RefineConfig(StageConfig):
@@ -111,10 +114,34 @@ class MeshConfig(StageConfig):
     the shrinking of plain Laplacian relaxation (about 0.2 voxel inward on a sphere after 20
     plain steps); ``false``: Gibson's plain relaxation."""
 
+    opening: Literal["auto"] | int = Field("auto")
+    """Radius (voxels) of a morphological opening of the volume before meshing, which removes solid
+    parts narrower than ``2 · opening + 1`` voxels: the lumps of air that colour carving keeps where
+    a few textureless or grazing views happen to agree; it also rounds convex edges by about
+    ``opening`` voxels (:func:`worker.pipeline.mesh.open_volume`).
+    ``auto``: 2 for a volume carved by the colour test alone, 0 for one carved from silhouettes
+    (the hull fixes its outline; thin true parts such as the temple's columns would go). On
+    synthetic_stele with true cameras (carve output, refined) 0 / 1 / 2 / 3 voxels gave F-score at
+    2 % 90.1 / 91.5 / 91.5 / 91.2 %, accuracy p90 2.45 / 2.18 / 2.09 / 2.03 % of the diagonal,
+    completeness 95.5 / 94.8 / 93.9 / 92.6 % and colour error 17.9 / 16.4 / 15.4 / 14.9 levels."""
+
     min_component_fraction: float = Field(0.05, ge=0, le=1)
     """Drop solid components (6-connected voxels) smaller than this fraction of the largest one
     before meshing (carving leaves floating specks, and lids of air at the top of the box where
     the views see the far, uniform ground: 1.4 % of the stele's volume); 0 keeps every component."""
+
+    @field_validator("opening")
+    @classmethod
+    def _opening_range(cls, value: Literal["auto"] | int) -> Literal["auto"] | int:
+        if value != "auto" and not 0 <= value <= 8:
+            raise ValueError("opening must be 'auto' or a radius of 0 to 8 voxels")
+        return value
+
+    def opening_radius(self, silhouette_carved: bool) -> int:
+        """The opening's radius for a volume carved from silhouettes or not (``auto`` resolved)."""
+        if self.opening == "auto":
+            return 0 if silhouette_carved else AUTO_OPENING
+        return self.opening
 
     max_faces: int | None = Field(None, ge=4)
     """Face budget: when the SurfaceNet has more triangles, the volume is resampled to the
