@@ -67,6 +67,11 @@ def bench_case(datasets: Path, name: str, rel: str, par: str | None, pattern: st
         shutil.rmtree(root, ignore_errors=True)
 
 
+def default_datasets() -> Path:
+    """The shared data sets: ``$APADANA_DATASETS``, else ``../shared/datasets`` beside the repository."""
+    return Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+
+
 def write_results(out: Path, results: list[dict[str, Any]], **extra: Any) -> None:
     """Write a benchmark's ``results`` with the machine and the time to ``out`` (JSON)."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -78,8 +83,7 @@ def write_results(out: Path, results: list[dict[str, Any]], **extra: Any) -> Non
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("bench/track.json"))
-    default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-    parser.add_argument("--datasets", type=Path, default=default)
+    parser.add_argument("--datasets", type=Path, default=default_datasets())
     args = parser.parse_args()
     results: list[dict[str, Any]] = []
     for name, rel, par, pattern in CASES:

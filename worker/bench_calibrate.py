@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from worker.bench import write_results
+from worker.bench import default_datasets, write_results
 from worker.pipeline.camera_import import match_cameras
 from worker.pipeline.colmap_io import read_model
 from worker.pipeline.configs import JobOptions
@@ -225,8 +225,7 @@ def print_table(results: list[dict[str, Any]]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("bench/calibrate.json"))
-    default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-    parser.add_argument("--datasets", type=Path, default=default)
+    parser.add_argument("--datasets", type=Path, default=default_datasets())
     parser.add_argument("--only", action="append", help="case name (repeatable): " + ", ".join(c.name for c in CASES))
     parser.add_argument("--keep", type=Path, help="keep and reuse the workspaces under this folder")
     parser.add_argument("--options-file", type=Path, help="job options (JSON) for every case")

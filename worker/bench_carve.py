@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.bench import default_datasets
 from worker.pipeline import carve, exposure, mesh
 from worker.pipeline.camera_import import import_cameras
 from worker.pipeline.carving.render import SilhouetteRenderer, volume_silhouettes
@@ -413,8 +414,7 @@ def report_case(label: str, figures: dict[str, Any]) -> dict[str, Any]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("bench/carve.json"))
-    default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-    parser.add_argument("--datasets", type=Path, default=default)
+    parser.add_argument("--datasets", type=Path, default=default_datasets())
     own = ("templeRing-video", "dinoRing-video")
     parser.add_argument("--only", choices=("templeRing", "dinoRing", "stele", *own), action="append")
     parser.add_argument("--own-cameras", action="store_true", help="only the video cases with our own cameras")

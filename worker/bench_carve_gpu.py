@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import inspect
 import json
-import os
 import platform
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -294,15 +293,16 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     ex = sub.add_parser("export", help="record the speed case here")
     ex.add_argument("--out", type=Path, default=Path(".device/carve_case.npz"))
-    default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-    ex.add_argument("--datasets", type=Path, default=default)
+    ex.add_argument("--datasets", type=Path, default=None, help="default: $APADANA_DATASETS or ../shared/datasets")
     rp = sub.add_parser("run", help="replay a recorded case on this machine's GL")
     rp.add_argument("--case", type=Path, default=Path(".device/carve_case.npz"))
     rp.add_argument("--out", type=Path, default=Path("bench/carve_gpu.json"))
     rp.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
     if args.command == "export":
-        return export(args.out, args.datasets)
+        from worker.bench import default_datasets
+
+        return export(args.out, args.datasets or default_datasets())
     return run(args.case, args.out, args.repeats)
 
 

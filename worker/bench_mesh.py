@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from worker.bench import default_datasets
 from worker.pipeline import colour, export, mesh
 from worker.pipeline.configs import JobOptions
 from worker.pipeline.configs.colour import ColourConfig
@@ -232,8 +233,7 @@ def stele_cases(stele: Path, work: Path) -> dict[str, Any]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("bench/mesh.json"))
-    default = Path(os.environ.get("APADANA_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-    parser.add_argument("--datasets", type=Path, default=default)
+    parser.add_argument("--datasets", type=Path, default=default_datasets())
     parser.add_argument("--work", type=Path, default=None, help="keep the workspaces here (default: a temp dir)")
     args = parser.parse_args()
     results: dict[str, Any] = {"surface_nets_sphere": sphere_case()}

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from worker.bench import default_datasets
 from worker.pipeline.colmap_io import read_model
 from worker.pipeline.configs import JobOptions
 from worker.pipeline.evaluate import similarity_umeyama
@@ -93,7 +94,7 @@ def measure(root: Path, stele: Path) -> dict[str, Any]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("bench/pipeline.json"))
-    parser.add_argument("--datasets", type=Path, default=Path(os.environ.get("APADANA_DATASETS", "../shared/datasets")))
+    parser.add_argument("--datasets", type=Path, default=default_datasets())
     parser.add_argument("--work", type=Path, default=None, help="keep the workspace here (default: a temp dir)")
     args = parser.parse_args()
     stele = args.datasets / "synthetic_stele"
