@@ -1,8 +1,8 @@
 """The carve benchmark's speed case, carried to a GPU machine (issue 4: "when a GPU machine is
 available, run the same carve benchmark there once, in one prepared script").
 
-A GPU machine here has no network, no data sets and none of the project's packages but NumPy,
-so the case travels as one file and replays with NumPy and moderngl alone:
+A GPU machine here has no network, no data sets and of the project's packages only NumPy, SciPy
+and OpenCV, so the case travels as one file and replays with those and moderngl:
 
     # here (the full install and ../shared/datasets): record the case, carved on this machine's GL
     python -m worker.bench_carve_gpu export --out .device/carve_case.npz
