@@ -311,3 +311,75 @@ def test_temple_ring_video(datasets: Path, tmp_path: Path) -> None:
     assert cmp["rotation_deg"]["median"] < 1.5 and cmp["centre_pct"]["median"] < 1.0, cmp
     assert abs(report["focal_px"] / 1523.0 - 1) < 0.03
     assert report["reprojection"]["mean_px"] < 0.6
+
+
+# --------------------------------------------------------------------------------------------
+# the focal length of near-orthographic views from the long matched tracks
+
+
+def _orthographic_ring(focal: float, short_focal: float) -> tuple[Any, Any]:
+    """A ring of 12 cameras 10 units from points in a ±0.8 cube (640 × 480): 200 tracks seen in
+    5 consecutive cameras projected with ``focal``, 300 tracks seen in 2 projected with
+    ``short_focal`` (a bias the long tracks do not share); the table and a reconstruction at the
+    true poses and points, its focal halfway."""
+    from tests.fixtures import look_at
+    from worker.pipeline.sfm.bundle import project
+    from worker.pipeline.sfm.reconstruction import Reconstruction, rotation_vector
+    from worker.pipeline.sfm.tracks import TrackTable
+
+    rng = np.random.default_rng(3)
+    angles = np.radians(np.arange(12) * 8.0)
+    centres = 10.0 * np.stack([np.cos(angles), np.sin(angles), np.zeros(12)], axis=1)
+    R = look_at(centres, np.zeros(3))
+    t = -np.einsum("nij,nj->ni", R, centres)
+    n_long, n_short = 200, 300
+    points = rng.uniform(-0.8, 0.8, (n_long + n_short, 3))
+    track, frame = [], []
+    for p in range(n_long + n_short):
+        first = int(rng.integers(0, 12 - (5 if p < n_long else 2) + 1))
+        views = np.arange(first, first + (5 if p < n_long else 2))
+        track += [p] * len(views)
+        frame += views.tolist()
+    track_a, frame_a = np.array(track, np.int64), np.array(frame, np.int64)
+    f_obs = np.where(track_a < n_long, focal, short_focal)
+    xy = np.zeros((len(track_a), 2))
+    for fo in (focal, short_focal):
+        sel = f_obs == fo
+        params = np.array([fo, 319.5, 239.5, 0.0, 0.0])
+        xy[sel] = project(
+            params, np.array([rotation_vector(r) for r in R[frame_a[sel]]]), t[frame_a[sel]], points[track_a[sel]]
+        )
+    table = TrackTable(track=track_a, frame=frame_a, xy=xy, n_frames=12)
+    recon = Reconstruction.empty(table, np.array([0.5 * (focal + short_focal), 319.5, 239.5, 0.0, 0.0]))
+    for k in range(12):
+        recon.set_pose(k, R[k], t[k])
+    recon.points[:] = points
+    recon.has_point[:] = True
+    return table, recon
+
+
+def test_long_track_focal_on_near_orthographic_views() -> None:
+    """On near-orthographic views (half-diagonal / f = 0.13) the focal length is re-estimated on
+    the tracks seen in at least four key-frames alone: the two-view tracks projected with another
+    focal do not pull it (the exact 3000 px back from 2750 px), and the report says so."""
+    table, recon = _orthographic_ring(3000.0, 2500.0)
+    cfg = CalibrateConfig()
+    info = calibrate_stage.long_track_focal(table, recon, 0, 0, cfg, 640, 480)
+    assert info is not None and info["min_views"] == 4 and info["keyframes_held"] == []
+    assert info["observations"] == 200 * 5
+    assert abs(info["long_tracks_focal_px"] - 3000.0) < 3.0
+    assert abs(recon.params[0] - 3000.0) < 3.0
+    # all tracks together settle between the two focal lengths
+    mixed = _orthographic_ring(3000.0, 2500.0)[1]
+    from worker.pipeline.sfm.adjust import adjust
+
+    adjust(table, mixed, None, refine=frozenset({"f"}), fixed_frames=[0], max_nfev=100)
+    assert mixed.params[0] < 2990.0
+
+
+def test_long_track_focal_leaves_wide_views_alone() -> None:
+    """Views wider than the near-orthographic limit (half-diagonal / f = 0.4) keep their focal."""
+    table, recon = _orthographic_ring(1000.0, 900.0)
+    before = recon.params.copy()
+    assert calibrate_stage.long_track_focal(table, recon, 0, 0, CalibrateConfig(), 640, 480) is None
+    np.testing.assert_array_equal(recon.params, before)

@@ -571,3 +571,35 @@ def test_sift_cache_detects_once_per_frame_and_budget() -> None:
     assert len(first.xy) == len(kps) > 50
     np.testing.assert_array_equal(first.xy, np.array([k.pt for k in kps], np.float32))
     np.testing.assert_array_equal(first.desc, desc)
+
+
+def test_sift_tracks_stop_at_failure_skips_a_row_after_its_first_unverified_pair() -> None:
+    """With ``stop_at_failure`` the pairs sharing a first frame are tried in order and the rest of
+    that row is skipped after one fails verification: frame 0 matches its shifted copies 1 and 2,
+    not the unrelated frame 3, so (0, 2) listed after (0, 3) is skipped; the other rows, and a
+    failure at a row's end, leave the tracks exactly as matching every pair."""
+    import cv2
+
+    import worker.pipeline.sfm.matching as matching
+
+    rng = np.random.default_rng(5)
+    texture = np.asarray(cv2.GaussianBlur(rng.integers(0, 255, (260, 320)).astype(np.uint8), (0, 0), 1.2), np.uint8)
+    other = np.asarray(cv2.GaussianBlur(rng.integers(0, 255, (260, 320)).astype(np.uint8), (0, 0), 1.2), np.uint8)
+    images: dict[int, NDArray[np.uint8]] = {
+        0: texture[20:220, 20:300],
+        1: texture[24:224, 27:307],
+        2: texture[28:228, 34:314],
+        3: other[20:220, 20:300],
+    }
+    frames = [0, 1, 2, 3]
+    order = [(0, 1), (0, 3), (0, 2), (1, 2)]
+    full = matching.sift_tracks(images.__getitem__, frames, order, max_features=400)
+    assert {(0, 1), (0, 2), (1, 2)} <= set(full.pairs) and (0, 3) not in full.pairs
+    stopped = matching.sift_tracks(images.__getitem__, frames, order, max_features=400, stop_at_failure=True)
+    assert set(stopped.pairs) == {(0, 1), (1, 2)}
+    last = [(0, 1), (0, 2), (0, 3), (1, 2)]
+    a = matching.sift_tracks(images.__getitem__, frames, last, max_features=400)
+    b = matching.sift_tracks(images.__getitem__, frames, last, max_features=400, stop_at_failure=True)
+    assert a.pairs == b.pairs
+    for x, y in ((a.track, b.track), (a.frame, b.frame), (a.xy, b.xy)):
+        np.testing.assert_array_equal(x, y)

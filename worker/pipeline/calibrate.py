@@ -17,7 +17,9 @@
    neighbours; fragments left out of the merge grown the same way and merged through a shared
    camera).
 6. **Global bundle adjustment** of all key-frames and points, shared intrinsics, Huber loss,
-   outlier rejection between rounds (``sfm/adjust.py`` over ``sfm/bundle.py``).
+   outlier rejection between rounds (``sfm/adjust.py`` over ``sfm/bundle.py``); on near-orthographic
+   views the focal length then re-estimated on the matched tracks seen in many key-frames
+   (:func:`long_track_focal`).
 7. **All frames**: each non-key frame resected against the final points and refined
    (``sfm/register.py``), then one more adjustment over every frame (``bundle_all_frames``).
 
@@ -43,7 +45,7 @@ from numpy.typing import NDArray
 from worker.pipeline.colmap_io import write_text
 from worker.pipeline.configs.calibrate import CalibrateConfig
 from worker.pipeline.runner import StageError
-from worker.pipeline.sfm.adjust import adjust, reject_outliers
+from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty, reject_outliers
 from worker.pipeline.sfm.bridge import BridgeOptions, bridge_fragments
 from worker.pipeline.sfm.camera import default_params
 from worker.pipeline.sfm.export import to_model
@@ -72,6 +74,9 @@ pair searched among all pairs; larger sets are split like a video's key-frames."
 
 LOOP_MAX_ANGLE_DEG = 45.0
 """Loop-closure observations between frames whose merged optical axes differ by more are dropped."""
+
+MIN_LONG_TRACK_OBSERVATIONS = 6
+"""Fewest observations of long matched tracks in every key-frame for :func:`long_track_focal`."""
 
 HISTOGRAM_EDGES_PX = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0)
 """Bins of the reported reprojection-error histogram (px); the last bin is open."""
@@ -194,25 +199,40 @@ def extra_matches(
     if is_video and cfg.keyframe_sift_window > 0:
         w = cfg.keyframe_sift_window
         pairs = [(a, b) for i, a in enumerate(keyframes) for b in keyframes[i + 1 : i + 1 + w]]
-        new = sift_tracks(features, keyframes, pairs, max_features=cfg.keyframe_sift_features)
+        new = sift_tracks(features, keyframes, pairs, max_features=cfg.keyframe_sift_features, stop_at_failure=True)
         before = table.n_obs
         table = table.extended(new.frame, new.xy, new.track)
         info = {
-            "kind": f"key-frame SIFT (each with the next {w})",
+            "kind": f"key-frame SIFT (each with the next {w}, up to its first unverified pair)",
             "pairs_matched": len(new.pairs),
             "observations_added": table.n_obs - before,
         }
     if is_video and cfg.loop_closure and loop:
-        table, info["loop_closure"] = loop_matches(table, image, keyframes, features)
+        table, info["loop_closure"] = loop_matches(table, image, keyframes, features, loop_budget(cfg))
     return table, info
 
 
+def loop_budget(cfg: CalibrateConfig) -> int | None:
+    """The SIFT keypoint budget of the loop closure's end key-frames: the key-frame matching's
+    (their features then come from the same detection) when ``cfg.loop_shares_keyframe_features``
+    and that matching is on, else the loop closure's own."""
+    if cfg.loop_shares_keyframe_features and cfg.keyframe_sift_window > 0:
+        return cfg.keyframe_sift_features
+    return None
+
+
 def loop_matches(
-    table: TrackTable, image: ImageFn, keyframes: list[int], cache: SiftCache | None = None
+    table: TrackTable,
+    image: ImageFn,
+    keyframes: list[int],
+    cache: SiftCache | None = None,
+    max_features: int | None = None,
 ) -> tuple[TrackTable, dict[str, Any]]:
     """The table with the loop-closure observations (``sfm/loop.py``) and their report;
-    ``cache``: SIFT features to reuse (of the frames ``image`` reads)."""
-    loop = close_loop(table, image, keyframes, LoopOptions(), cache)
+    ``cache``: SIFT features to reuse (of the frames ``image`` reads); ``max_features``: the SIFT
+    keypoint budget of the end key-frames (default ``LoopOptions.max_features``)."""
+    opts = LoopOptions() if max_features is None else LoopOptions(max_features=max_features)
+    loop = close_loop(table, image, keyframes, opts, cache)
     return loop.table, {
         "closed": bool(loop.links),
         "links": [{"first": a, "last": b, "matches": abs(k)} for a, b, k in loop.links],
@@ -273,6 +293,57 @@ def enough_matched(table: TrackTable, recon: Reconstruction, first_matched: int,
     obs = obs[table.track[obs] >= first_matched]
     counts = np.bincount(table.frame[obs], minlength=table.n_frames)
     return bool(np.all(counts[recon.registered] >= cfg.keyframe_sift_min_observations))
+
+
+def long_track_focal(
+    table: TrackTable,
+    recon: Reconstruction,
+    first_matched: int,
+    gauge: int,
+    cfg: CalibrateConfig,
+    width: int,
+    height: int,
+) -> dict[str, Any] | None:
+    """On near-orthographic views (half image diagonal / f below ``cfg.orthographic_radius``) the
+    focal length is set by the small perspective differences between near and far points, and the
+    key-frame adjustment's focal leans on the many matched (SIFT) tracks seen in two or three
+    key-frames only (dinoRing from the true cameras: tracks in ≥ 2 key-frames −5.4 %, ≥ 3 −3.6 %,
+    ≥ 4 −0.6 %). There the focal length is re-estimated by an adjustment (a copy, every registered
+    key-frame, the matched tracks seen in at least ``cfg.orthographic_focal_min_views`` of them,
+    focal free; the key-frames with fewer than :data:`MIN_LONG_TRACK_OBSERVATIONS` of them held)
+    and ``recon`` is then adjusted on all its active observations with that focal held, in place.
+    Returns the report, None where the views are not near-orthographic or the long tracks miss
+    most key-frames."""
+    f0 = float(recon.params[0])
+    r_max = 0.5 * float(np.hypot(width, height)) / f0
+    if r_max >= cfg.orthographic_radius:
+        return None
+    ok = recon.obs_ok & recon.registered[table.frame] & recon.has_point[table.track] & (table.track >= first_matched)
+    views = np.bincount(table.track[ok], minlength=table.n_tracks)
+    long = ok & (views[table.track] >= cfg.orthographic_focal_min_views)
+    per_frame = np.bincount(table.frame[long], minlength=table.n_frames)
+    weak = [f for f in np.flatnonzero(recon.registered).tolist() if per_frame[f] < MIN_LONG_TRACK_OBSERVATIONS]
+    if len(weak) > recon.registered.sum() // 2:
+        return None
+    trial = recon.copy()
+    trial.obs_ok = long
+    trial.drop_weak_points(table)
+    held = [gauge, *weak]
+    before = intrinsics_uncertainty(table, recon, frozenset({"f"}), [gauge])
+    adjust(table, trial, None, refine=frozenset({"f"}), fixed_frames=held, max_nfev=100, ftol=cfg.global_ftol)
+    after = intrinsics_uncertainty(table, trial, frozenset({"f"}), held)
+    recon.params[0] = trial.params[0]
+    adjust(table, recon, None, refine=frozenset(), fixed_frames=[gauge], max_nfev=100, ftol=cfg.global_ftol)
+    return {
+        "half_diagonal_over_f": round(r_max, 4),
+        "min_views": cfg.orthographic_focal_min_views,
+        "observations": int(long.sum()),
+        "keyframes_held": weak,
+        "all_tracks_focal_px": round(f0, 2),
+        "all_tracks_sd_px": round(before.sd("f"), 2) if before is not None else None,
+        "long_tracks_focal_px": round(float(trial.params[0]), 2),
+        "long_tracks_sd_px": round(after.sd("f"), 2) if after is not None else None,
+    }
 
 
 def leftover_fragments(
@@ -435,7 +506,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         loop_obs = np.zeros(table.n_obs, bool)
         if is_video and cfg.loop_closure:
             before = table
-            table, matching["loop_closure"] = loop_matches(table, sift.image, kf, sift)
+            table, matching["loop_closure"] = loop_matches(table, sift.image, kf, sift, loop_budget(cfg))
             loop_obs = new_observations(before, table)
 
     gopts = GrowOptions(
@@ -509,7 +580,8 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
     with timer.step("global_ba"):
         progress(0.65, "global bundle adjustment")
         triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
-        global_adjust(table, merged, refine, gauge, cfg, rounds=1)
+        global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.merged_ftol)
+        long_focal = long_track_focal(table, merged, n_tracked, gauge, cfg, width, height) if matched_only else None
     with timer.step("principal_point"):
         progress(0.72, "principal point")
         pp = choose_principal_point(table, merged, cfg.refine_principal_point, width, height, refine, gauge)
@@ -601,6 +673,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
             "sd_px": list(pp.sd_px) if pp.sd_px is not None else None,
             "note": pp.note,
         },
+        "orthographic_focal": long_focal,
         "keyframe_adjustment": "matched (SIFT) tracks only; non-key frames then adjusted with the key-frames held"
         if matched_only
         else "all tracks",

@@ -58,8 +58,15 @@ class CalibrateConfig(StageConfig):
     """The global adjustments after their first (3 px Huber) round, the distortion trials and
     every round of the adjustment over all frames stop when a step lowers the robust cost by less
     than this fraction of it (or after their step limit); the first round after the merge stops at
-    1e-6. Near the optimum the Huber IRLS steps gain ~1e-5 of the cost each for dozens of steps
+    ``merged_ftol``. Near the optimum the Huber IRLS steps gain ~1e-5 of the cost each for dozens of steps
     (templeRing: the last 28 of 40 steps gained 1e-4 of the cost in all); 1e-8 ran them all."""
+
+    merged_ftol: float = Field(1e-5, gt=0, lt=1)
+    """The first global adjustment after the merge (3 px Huber) stops when a step lowers the
+    robust cost by less than this fraction of it (or after 100 steps); the outlier rejection and
+    the 1 px rounds that follow finish the convergence. 1e-6 took templeRing 35 steps (0.95 CPU-s);
+    1e-5 gives the same benchmark figures to three decimals except dinoSparseRing's centre error
+    (1.449 → 1.466 %, a case without a centre bar)."""
 
     min_triangulation_angle_deg: float = Field(1.0, ge=0, lt=90)
     """Smallest triangulation angle of a new 3D point (degrees)."""
@@ -82,12 +89,34 @@ class CalibrateConfig(StageConfig):
     1500 rather than 2000: templeRing's centre error 0.34 → 0.23 %, synthetic_stele's rotation
     0.052 → 0.047° (its centre 0.058 → 0.077 %, still within the 0.1 % bar)."""
 
+    loop_shares_keyframe_features: bool = True
+    """The loop closure matches the end key-frames' SIFT features of the key-frame matching (the
+    ``keyframe_sift_features`` budget, one detection per frame) rather than its own 3000-keypoint
+    detection: templeRing's matching 6.5 → 5.6 CPU-s (focal +0.26 → +0.44 %, centre 0.228 →
+    0.231 %); dinoRing (fewer than 1500 keypoints a frame) and synthetic_stele (its loop links all
+    rejected by the view angle) unchanged."""
+
     keyframe_sift_only: bool = True
     """For a video, adjust the key-frames and the intrinsics on the key-frame SIFT tracks alone
     (where every key-frame has enough of them), then register and adjust the other frames on the
     track stage's tracks with the key-frames held: tracked points drift by fractions of a pixel
     along a track (exposure changes, sliding), which bends a long sequence (synthetic_stele: key-frame
     rotation error 0.47° with all tracks, 0.04° with SIFT tracks only)."""
+
+    orthographic_radius: float = Field(0.2, gt=0)
+    """Views count as near-orthographic when half the image diagonal over the focal length is
+    below this (the distortion choice's ``min_radius_k1``: dinoRing 0.12, templeRing 0.26,
+    synthetic_stele above); there the focal length comes from the long matched tracks
+    (``orthographic_focal_min_views``)."""
+
+    orthographic_focal_min_views: int = Field(4, ge=2, le=50)
+    """On near-orthographic views, the focal length is re-estimated on the matched (SIFT) tracks
+    seen in at least this many key-frames, then held (``calibrate.long_track_focal``). dinoRing:
+    focal −5.54 → −0.76 %, centre 0.594 → 0.496 %; 3 views gave −3.83 %, 5 views −2.99 %. From the
+    true cameras, the adjustment on tracks seen in ≥ 2, 3, 4 key-frames gave −5.4, −3.6, −0.6 %;
+    the focal's standard deviation there is 1.3–2.3 %, so single figures move by ~2 % with small
+    changes to the features (five other SIFT settings: −2.1, +1.8, −1.2, −1.1 % with this step, and
+    −6.1 % where too few SIFT tracks left it off; without it such settings gave −6.1 … +11.4 %)."""
 
     keyframe_sift_min_observations: int = Field(40, ge=0)
     """Fewest SIFT observations in every key-frame for ``keyframe_sift_only`` to apply."""

@@ -157,8 +157,8 @@ class SiftCache:
     SIFT's ``contrast_threshold`` and ``nfeatures`` = the budget. (The strongest ``n`` of a larger
     detection are the same keypoints, but SIFT returns them in another order, and the order steers
     the RANSAC sampling of the pair's verification: a detection per budget keeps the matches
-    exactly as they were. Serving the loop closure's 3000-keypoint budget and the key-frames' 1500
-    from one detection saved 0.5 CPU-s on templeRing but moved dinoRing's focal error −5.5 → −6.8 %.)"""
+    exactly as they were. The calibrate stage now gives the loop closure the key-frames' budget, so
+    the end key-frames are detected once: ``CalibrateConfig.loop_shares_keyframe_features``.)"""
 
     def __init__(self, image: ImageFn, contrast_threshold: float = CONTRAST_THRESHOLD, equalise: bool = True):
         self.image = image
@@ -226,6 +226,34 @@ class NewTracks:
         return NewTracks(ids.astype(np.int64), self.frame[sel], self.xy[sel], self.pairs)
 
 
+_Tried = tuple[PairMatch | None, SiftCounts]
+
+
+def _match_rows(
+    match: Callable[[tuple[int, int]], _Tried], rows: Sequence[tuple[int, tuple[int, int]]], stop_at_failure: bool
+) -> dict[tuple[int, int], _Tried]:
+    """``match`` of every index pair of ``rows`` ((row key, pair) in order) on the worker threads;
+    with ``stop_at_failure``, round ``k`` matches the ``k``-th pair of each row whose earlier pairs
+    all verified (a row stops at its first failure)."""
+    if not stop_at_failure:
+        pairs = list(dict.fromkeys(ij for _, ij in rows))
+        return dict(zip(pairs, _map(match, pairs), strict=True))
+    by_row: dict[int, list[tuple[int, int]]] = {}
+    for key, ij in rows:
+        if ij not in by_row.setdefault(key, []):
+            by_row[key].append(ij)
+    out: dict[tuple[int, int], _Tried] = {}
+    alive = set(by_row)
+    for k in range(max((len(v) for v in by_row.values()), default=0)):
+        todo = [(key, by_row[key][k]) for key in by_row if key in alive and len(by_row[key]) > k]
+        todo = [(key, ij) for key, ij in todo if ij not in out]
+        for (key, ij), result in zip(todo, _map(match, [ij for _, ij in todo]), strict=True):
+            out[ij] = result
+            if result[0] is None:
+                alive.discard(key)
+    return out
+
+
 def sift_tracks(
     image: ImageFn | SiftCache,
     frames: Sequence[int],
@@ -235,6 +263,7 @@ def sift_tracks(
     contrast_threshold: float = CONTRAST_THRESHOLD,
     equalise: bool = True,
     max_features: int = SIFT_MAX_FEATURES,
+    stop_at_failure: bool = False,
 ) -> NewTracks:
     """SIFT tracks over ``frames`` from the matches of ``pairs`` (frame indices, both in ``frames``).
 
@@ -244,25 +273,36 @@ def sift_tracks(
     default 0.04) is lowered: dark, matte, low-texture objects (the Middlebury dino: ~150 keypoints
     an image with the defaults, ~1,200 this way) then get enough keypoints for views ~23° apart to
     match. ``max_features``: the strongest keypoints kept per image (matching costs grow with its
-    square)."""
+    square).
+
+    ``stop_at_failure``: the pairs that share their first frame are tried in their order in
+    ``pairs``, and those after the first that fails verification are skipped (a key-frame with its
+    next ones, widening baselines: templeRing, dinoRing and synthetic_stele verify no pair after a
+    failed one, and skip 15, 30 and 18 pairs of 120, 185 and 200)."""
     frames = [int(f) for f in frames]
     pos = {f: i for i, f in enumerate(frames)}
     cache = image if isinstance(image, SiftCache) else SiftCache(image, contrast_threshold, equalise)
     cache.prefetch(frames, max_features)
     features: list[Features] = [cache.features(f, max_features) for f in frames]
-    index_pairs = [tuple(sorted((pos[a], pos[b]))) for a, b in pairs]
+    index_pairs = [(int(a), int(b)) for a, b in (sorted((pos[a], pos[b])) for a, b in pairs)]
 
-    def match(ij: tuple[int, ...]) -> tuple[PairMatch | None, SiftCounts]:
+    def match(ij: tuple[int, int]) -> tuple[PairMatch | None, SiftCounts]:
         own = SiftCounts()
         return verified_matches(features[ij[0]], features[ij[1]], ratio, ransac_px, own), own
 
     counts = SiftCounts()
     matches: PairMatches = {}
-    for (i, j), (m, own) in zip(index_pairs, _map(match, index_pairs), strict=True):
+    tried = _match_rows(
+        match, [(int(pos[a]), ij) for (a, _), ij in zip(pairs, index_pairs, strict=True)], stop_at_failure
+    )
+    for ij in index_pairs:
+        if ij not in tried:
+            continue
+        m, own = tried[ij]
         for name in (f.name for f in fields(SiftCounts)):
             setattr(counts, name, getattr(counts, name) + getattr(own, name))
         if m is not None:
-            matches[(i, j)] = m
+            matches[ij] = m
     empty = NewTracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), {})
     if not matches:
         return empty
