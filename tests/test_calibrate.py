@@ -366,7 +366,7 @@ def test_long_track_focal_on_near_orthographic_views() -> None:
     cfg = CalibrateConfig()
     info = calibrate_stage.long_track_focal(table, recon, 0, 0, cfg, 640, 480)
     assert info is not None and info["min_views"] == 4 and info["keyframes_held"] == []
-    assert info["observations"] == 200 * 5
+    assert info["adopted"] and info["observations"] == 200 * 5
     assert abs(info["long_tracks_focal_px"] - 3000.0) < 3.0
     assert abs(recon.params[0] - 3000.0) < 3.0
     # all tracks together settle between the two focal lengths
@@ -383,3 +383,19 @@ def test_long_track_focal_leaves_wide_views_alone() -> None:
     before = recon.params.copy()
     assert calibrate_stage.long_track_focal(table, recon, 0, 0, CalibrateConfig(), 640, 480) is None
     np.testing.assert_array_equal(recon.params, before)
+
+
+def test_long_track_focal_needs_long_tracks_in_most_key_frames_and_a_sharp_estimate(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """No verdict when the long tracks miss most key-frames; a focal whose standard deviation
+    exceeds the limit is reported but not adopted."""
+    table, recon = _orthographic_ring(3000.0, 2500.0)
+    before = recon.params.copy()
+    strict = CalibrateConfig(orthographic_focal_min_views=6)  # no track is seen in 6 key-frames
+    assert calibrate_stage.long_track_focal(table, recon, 0, 0, strict, 640, 480) is None
+    monkeypatch.setattr(calibrate_stage, "MAX_LONG_TRACK_FOCAL_SD", -1.0)  # none is sharp enough (sd 0 here)
+    info = calibrate_stage.long_track_focal(table, recon, 0, 0, CalibrateConfig(), 640, 480)
+    assert info is not None and not info["adopted"]
+    assert abs(info["long_tracks_focal_px"] - 3000.0) < 3.0  # what it found
+    np.testing.assert_array_equal(recon.params, before)  # but the reconstruction keeps its own

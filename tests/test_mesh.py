@@ -159,7 +159,8 @@ def test_opening_removes_what_is_too_thin_and_keeps_the_rest() -> None:
     assert (sphere & ~opened).sum() < 0.01 * sphere.sum()  # the sphere keeps its shape
     again, removed_again = open_volume(opened, 2)
     assert np.array_equal(again, opened) and removed_again == 0  # idempotent
-    assert open_volume(occ, 0) == (occ, 0)
+    same, none = open_volume(occ, 0)
+    assert same is occ and none == 0
 
 
 def test_opening_does_not_eat_a_solid_from_where_the_box_cuts_it() -> None:
@@ -171,20 +172,22 @@ def test_opening_does_not_eat_a_solid_from_where_the_box_cuts_it() -> None:
     assert not opened[8:12, 8:12, 6:15].any()  # the post is too thin for radius 2
     thin = np.zeros((9, 9, 9), bool)
     thin[4, 4, 2:7] = True
-    assert open_volume(thin, 1) == (thin, 0)  # all of it too thin: kept rather than emptied
+    kept, none = open_volume(thin, 1)
+    assert kept is thin and none == 0  # all of it too thin: kept rather than emptied
 
 
 def test_opening_auto_depends_on_how_the_volume_was_carved(tmp_path: Path) -> None:
     assert MeshConfig().opening_radius(silhouette_carved=False) == 2
     assert MeshConfig().opening_radius(silhouette_carved=True) == 0
     assert MeshConfig(opening=1).opening_radius(silhouette_carved=True) == 1
-    with pytest.raises(ValueError, match="opening"):
-        MeshConfig(opening=9)
+    for bad in (9, -1, True, "2"):
+        with pytest.raises(ValueError, match="opening"):
+            MeshConfig(opening=bad)
     occ = _sphere()
     occ[23, 23, 42:48] = True
     _write_volume(tmp_path, occ, np.eye(4))
     report = mesh.run(tmp_path, tmp_path, MeshConfig(), _noop)
-    assert report["opening"] == {"radius": 2, "voxels_removed": report["opening"]["voxels_removed"]}
+    assert report["opening"]["radius"] == 2
     assert report["opening"]["voxels_removed"] >= 6 and report["dropped_components"] == 0
     np.savez(
         tmp_path / "carve" / "volume.npz",

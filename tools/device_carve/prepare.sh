@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=.venv/bin/python
 mkdir -p .device/whl .device/gl
-[ -f .device/carve_case.npz ] || $PY -m worker.bench_carve_gpu export --out .device/carve_case.npz
+$PY -m worker.bench_carve_gpu export --out .device/carve_case.npz  # always: it must be today's carve
 version() { grep -i "^$1==" requirements.lock | cut -d= -f3; }
 $PY -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \

@@ -78,6 +78,10 @@ LOOP_MAX_ANGLE_DEG = 45.0
 MIN_LONG_TRACK_OBSERVATIONS = 6
 """Fewest observations of long matched tracks in every key-frame for :func:`long_track_focal`."""
 
+MAX_LONG_TRACK_FOCAL_SD = 0.05
+"""The long tracks' focal is adopted only when its standard deviation is at most this fraction of
+it (dinoRing: 63 px of 3293, 1.9 %)."""
+
 HISTOGRAM_EDGES_PX = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0)
 """Bins of the reported reprojection-error histogram (px); the last bin is open."""
 
@@ -311,9 +315,10 @@ def long_track_focal(
     ≥ 4 −0.6 %). There the focal length is re-estimated by an adjustment (a copy, every registered
     key-frame, the matched tracks seen in at least ``cfg.orthographic_focal_min_views`` of them,
     focal free; the key-frames with fewer than :data:`MIN_LONG_TRACK_OBSERVATIONS` of them held)
-    and ``recon`` is then adjusted on all its active observations with that focal held, in place.
-    Returns the report, None where the views are not near-orthographic or the long tracks miss
-    most key-frames."""
+    and, when its standard deviation is at most :data:`MAX_LONG_TRACK_FOCAL_SD` of it (``adopted``
+    in the report), ``recon`` takes it and is adjusted on all its active observations with it held,
+    in place; the caller then keeps the focal out of the later adjustments. Returns the report,
+    None where the views are not near-orthographic or the long tracks miss most key-frames."""
     f0 = float(recon.params[0])
     r_max = 0.5 * float(np.hypot(width, height)) / f0
     if r_max >= cfg.orthographic_radius:
@@ -332,9 +337,13 @@ def long_track_focal(
     before = intrinsics_uncertainty(table, recon, frozenset({"f"}), [gauge])
     adjust(table, trial, None, refine=frozenset({"f"}), fixed_frames=held, max_nfev=100, ftol=cfg.global_ftol)
     after = intrinsics_uncertainty(table, trial, frozenset({"f"}), held)
-    recon.params[0] = trial.params[0]
-    adjust(table, recon, None, refine=frozenset(), fixed_frames=[gauge], max_nfev=100, ftol=cfg.global_ftol)
+    f1 = float(trial.params[0])
+    adopted = after is not None and after.sd("f") <= MAX_LONG_TRACK_FOCAL_SD * f1
+    if adopted:
+        recon.params[0] = f1
+        adjust(table, recon, None, refine=frozenset(), fixed_frames=[gauge], max_nfev=100, ftol=cfg.global_ftol)
     return {
+        "adopted": adopted,
         "half_diagonal_over_f": round(r_max, 4),
         "min_views": cfg.orthographic_focal_min_views,
         "observations": int(long.sum()),
@@ -582,6 +591,8 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
         global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.merged_ftol)
         long_focal = long_track_focal(table, merged, n_tracked, gauge, cfg, width, height) if matched_only else None
+        if long_focal is not None and long_focal["adopted"]:  # held from here on (principal point, distortion)
+            refine = refine - {"f"}
     with timer.step("principal_point"):
         progress(0.72, "principal point")
         pp = choose_principal_point(table, merged, cfg.refine_principal_point, width, height, refine, gauge)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from worker.pipeline.configs.base import StageConfig
 
@@ -114,7 +114,7 @@ class MeshConfig(StageConfig):
     the shrinking of plain Laplacian relaxation (about 0.2 voxel inward on a sphere after 20
     plain steps); ``false``: Gibson's plain relaxation."""
 
-    opening: Literal["auto"] | int = Field("auto")
+    opening: Literal["auto"] | Annotated[int, Field(strict=True, ge=0, le=8)] = "auto"
     """Radius (voxels) of a morphological opening of the volume before meshing, which removes solid
     parts narrower than ``2 · opening + 1`` voxels: the lumps of air that colour carving keeps where
     a few textureless or grazing views happen to agree; it also rounds convex edges by about
@@ -129,13 +129,6 @@ class MeshConfig(StageConfig):
     """Drop solid components (6-connected voxels) smaller than this fraction of the largest one
     before meshing (carving leaves floating specks, and lids of air at the top of the box where
     the views see the far, uniform ground: 1.4 % of the stele's volume); 0 keeps every component."""
-
-    @field_validator("opening")
-    @classmethod
-    def _opening_range(cls, value: Literal["auto"] | int) -> Literal["auto"] | int:
-        if value != "auto" and not 0 <= value <= 8:
-            raise ValueError("opening must be 'auto' or a radius of 0 to 8 voxels")
-        return value
 
     def opening_radius(self, silhouette_carved: bool) -> int:
         """The opening's radius for a volume carved from silhouettes or not (``auto`` resolved)."""
