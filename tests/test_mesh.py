@@ -173,7 +173,7 @@ def test_opening_does_not_eat_a_solid_from_where_the_box_cuts_it() -> None:
     thin = np.zeros((9, 9, 9), bool)
     thin[4, 4, 2:7] = True
     kept, none = open_volume(thin, 1)
-    assert kept is thin and none == 0  # all of it too thin: kept rather than emptied
+    assert kept is thin and none is None  # all of it too thin: kept rather than emptied, and said
 
 
 def test_opening_auto_depends_on_how_the_volume_was_carved(tmp_path: Path) -> None:
@@ -197,3 +197,12 @@ def test_opening_auto_depends_on_how_the_volume_was_carved(tmp_path: Path) -> No
     )
     report = mesh.run(tmp_path, tmp_path, MeshConfig(refine={"enabled": "off"}), _noop)
     assert report["opening"] == {"radius": 0, "voxels_removed": 0}
+
+
+def test_the_report_says_when_the_opening_was_skipped(tmp_path: Path) -> None:
+    occ = np.zeros((12, 12, 12), bool)
+    occ[3:9, 5:8, 5:8] = True  # a bar 3 voxels thick: radius 2 would remove all of it
+    _write_volume(tmp_path, occ, np.eye(4))
+    report = mesh.run(tmp_path, tmp_path, MeshConfig(refine={"enabled": "off"}), _noop)
+    assert report["opening"]["voxels_removed"] is None and "every voxel" in report["opening"]["skipped"]
+    assert report["solid_voxels"] == occ.sum() and report["faces"] > 0

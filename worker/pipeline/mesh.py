@@ -86,7 +86,7 @@ class SurfaceNet:
 # volume clean-up
 
 
-def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_], int]:
+def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_], int | None]:
     """Morphological opening (Serra, "Image analysis and mathematical morphology", 1982): erosion
     then dilation by the 6-connected octahedron of ``radius`` voxels: the union of the octahedra
     that fit inside the solid. Removes the parts in which it does not fit (narrower than
@@ -95,7 +95,8 @@ def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_],
     voxel, and opening twice changes nothing. Beyond the grid the volume
     continues as at its border (edge padding), so a solid cut by the box — an object's foot on
     the box floor — is not eaten from the cut. Returns the opened (X, Y, Z) bool volume and the
-    number of voxels removed (the volume unchanged, 0, when the opening would leave nothing)."""
+    number of voxels removed — or the volume unchanged and None when the opening would leave
+    nothing (all of it thinner than the octahedron: better the lumps than no mesh)."""
     if radius <= 0 or not occ.any():
         return occ, 0
     padded = np.pad(occ, radius, mode="edge")
@@ -103,8 +104,8 @@ def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_],
     opened = ndimage.binary_opening(padded, cross, iterations=radius)
     inner = tuple(slice(radius, -radius) for _ in range(3))
     out = np.asarray(opened[inner] & occ, dtype=bool)
-    if not out.any():  # all of it thinner than the octahedron: better the lumps than nothing
-        return occ, 0
+    if not out.any():
+        return occ, None
     return out, int(occ.sum() - out.sum())
 
 
@@ -627,7 +628,8 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     return {
         "volume_shape": list(occ.shape),
         "solid_voxels": int(occ.sum()),
-        "opening": {"radius": radius, "voxels_removed": opened_voxels},
+        "opening": {"radius": radius, "voxels_removed": opened_voxels}
+        | ({"skipped": "the opening would have removed every voxel"} if opened_voxels is None else {}),
         "dropped_components": dropped_components,
         "dropped_voxels": dropped_voxels,
         "well_composed_added_voxels": net.added_voxels,

@@ -122,7 +122,7 @@ STAGES: tuple[Stage, ...] = (
         weight=0.4,
         inputs=("carve", "frames", "calibration"),
         outputs=("surface",),
-        summary="SurfaceNets (Gibson 1998) over the carved volume, relaxed, decimated, refined by multi-view NCC",
+        summary="SurfaceNets (Gibson 1998) over the carved volume (opened), relaxed, decimated, refined by multi-view NCC",
     ),
     Stage(
         name="colour",
