@@ -57,7 +57,7 @@ from worker.pipeline.sfm.matching import SiftCache, sift_tracks
 from worker.pipeline.sfm.merge import merge_fragments
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.register import Registration, register_frames
-from worker.pipeline.sfm.selfcal import choose_distortion, choose_principal_point, search_focal
+from worker.pipeline.sfm.selfcal import choose_distortion, choose_principal_point, image_radius, search_focal
 from worker.pipeline.sfm.threads import blas_threads
 from worker.pipeline.sfm.tracks import TrackTable, load_track_table
 from worker.pipeline.sfm.triangulate import triangulate_tracks
@@ -320,7 +320,7 @@ def long_track_focal(
     in place; the caller then keeps the focal out of the later adjustments. Returns the report,
     None where the views are not near-orthographic or the long tracks miss most key-frames."""
     f0 = float(recon.params[0])
-    r_max = 0.5 * float(np.hypot(width, height)) / f0
+    r_max = image_radius(width, height, f0)
     if r_max >= cfg.orthographic_radius:
         return None
     ok = recon.obs_ok & recon.registered[table.frame] & recon.has_point[table.track] & (table.track >= first_matched)
@@ -599,7 +599,17 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         merged, refine = pp.recon, pp.refine
     with timer.step("distortion"):
         progress(0.75, "radial distortion")
-        choice = choose_distortion(table, merged, cfg.distortion, width, height, refine, gauge, ftol=cfg.global_ftol)
+        choice = choose_distortion(
+            table,
+            merged,
+            cfg.distortion,
+            width,
+            height,
+            refine,
+            gauge,
+            min_radius_k1=cfg.orthographic_radius,
+            ftol=cfg.global_ftol,
+        )
         merged = choice.recon
         refine = choice.refine
     key_rmse = float(np.sqrt(np.mean(frame_errors(table, merged) ** 2)))

@@ -103,7 +103,7 @@ def open_volume(occ: NDArray[np.bool_], radius: int) -> tuple[NDArray[np.bool_],
     cross = ndimage.generate_binary_structure(3, 1)
     opened = ndimage.binary_opening(padded, cross, iterations=radius)
     inner = tuple(slice(radius, -radius) for _ in range(3))
-    out = np.asarray(opened[inner] & occ, dtype=bool)
+    out = np.asarray(opened[inner], dtype=bool)
     if not out.any():
         return occ, None
     return out, int(occ.sum() - out.sum())

@@ -105,9 +105,9 @@ class CalibrateConfig(StageConfig):
 
     orthographic_radius: float = Field(0.2, gt=0)
     """Views count as near-orthographic when half the image diagonal over the focal length is
-    below this (the distortion choice's ``min_radius_k1``: dinoRing 0.12, templeRing 0.26,
-    synthetic_stele above); there the focal length comes from the long matched tracks
-    (``orthographic_focal_min_views``)."""
+    below this (dinoRing 0.12–0.13, templeRing 0.26, synthetic_stele above): there k1 and k2 are
+    not estimated (a change of focal length mimics them) and the focal length comes from the long
+    matched tracks (``orthographic_focal_min_views``)."""
 
     orthographic_focal_min_views: int = Field(4, ge=2, le=50)
     """On near-orthographic views, the focal length is re-estimated on the matched (SIFT) tracks

@@ -125,6 +125,13 @@ def _rmse(table: TrackTable, recon: Reconstruction) -> float:
     return float(np.sqrt(np.mean(e**2))) if len(e) else 0.0
 
 
+def image_radius(width: int, height: int, focal: float) -> float:
+    """The normalised image radius ``r_max`` = half the image diagonal / f: how far from
+    orthographic the views are (the distortion terms and the near-orthographic focal step
+    of the calibrate stage decide on it)."""
+    return 0.5 * float(np.hypot(width, height)) / focal
+
+
 def choose_distortion(
     table: TrackTable,
     recon: Reconstruction,
@@ -144,8 +151,7 @@ def choose_distortion(
     ``auto`` a term is kept when the normalised image radius is large enough, it lowers the RMSE
     by at least ``min_gain`` (relative) and it does not sit at its bound ``K_BOUND``. Each trial
     adjustment stops after ``max_nfev`` steps or a relative cost decrease below ``ftol``."""
-    f = float(recon.params[0])
-    r_max = 0.5 * float(np.hypot(width, height)) / f
+    r_max = image_radius(width, height, float(recon.params[0]))
     fov = float(np.degrees(2 * np.arctan(r_max)))
     if mode == "none":
         return DistortionChoice(recon, refine, "not estimated (distortion = none)")
