@@ -37,19 +37,31 @@ class RefineConfig(StageConfig):
     inward: float = Field(6.0, ge=0.0, le=20.0)
     """Deepest offset searched into the solid, in voxels (carving errs outward)."""
 
-    outward: float = Field(4.0, ge=0.0, le=20.0)
-    """Farthest offset searched out of the solid, in voxels. A range much deeper than it is
-    wide biases the vertices whose scores are flat (a random peak) inward: synthetic_stele, true
-    cameras, F-score at 2 % 89.1 % with 1 outward / 5 inward, 90.1 % with 4 / 6."""
+    outward: float = Field(6.0, ge=0.0, le=20.0)
+    """Farthest offset searched out of the solid, in voxels. A range deeper than it is wide
+    biases the vertices whose scores are flat (a random peak) inward, and carving also takes
+    true surface away in places (pits in synthetic_stele's plinth top, 3–6 voxels deep):
+    synthetic_stele, true cameras, F-score at 2 % 89.1 % with 1 outward / 5 inward, 90.1 % with
+    4 / 6 (session 4); with the opening and spacing 1.0, 92.2 % with 4 / 6, 92.3 % with 5 / 6,
+    92.7 % with 6 / 6, 92.6 % with 8 / 6, 92.8 % with 7 / 7 (but accuracy p90 1.97 % against
+    1.93 % with 6 / 6); deeper inward alone (9 or 12 with 4 out) falls on false peaks: 90.5 /
+    88.7 %."""
 
-    step: float = Field(0.75, gt=0.0, le=4.0)
-    """Offset step, in voxels (the peak is refined between steps by a parabola)."""
+    step: float = Field(1.0, gt=0.0, le=4.0)
+    """Offset step, in voxels (the peak is refined between steps by a parabola). synthetic_stele
+    (range 6 / 6, spacing 1.0): F-score at 2 % 92.72 % with 0.75 (17 offsets), 92.73 % with 1.0
+    (13 offsets: the time of the 14 that 4 / 6 at 0.75 took)."""
 
     patch: int = Field(5, ge=3, le=11)
     """Patch side, in samples (centred on the point; an even side puts no sample at it)."""
 
-    spacing: float = Field(0.6, gt=0.0, le=4.0)
-    """Distance between patch samples on the tangent plane, in voxels."""
+    spacing: float = Field(0.8, gt=0.0, le=4.0)
+    """Distance between patch samples on the tangent plane, in voxels. synthetic_stele, true
+    cameras (range 4 / 6, step 0.75): F-score at 2 % 91.6 % with 0.6, 92.2 % with 1.0, 92.1 % with
+    1.3 (``patch`` 7 at 0.6: 92.1 %, for twice the time); with range 6 / 6, step 1: 92.3 / 92.6 /
+    92.7 % with 0.6 / 0.8 / 1.0: a wider patch correlates its fine stone texture more surely. The
+    tests' textured sphere seen by 8 ring views (45° apart) moves less with 1.0 (median 1.4 of its
+    2.5 voxels, 1.6 with 0.8, 1.8 with 0.6), hence 0.8."""
 
     silhouette_margin: float = Field(3.0, ge=0.0, le=20.0)
     """A view's patch counts only this many voxels or more inside the mesh's outline in that
