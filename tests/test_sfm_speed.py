@@ -6,12 +6,17 @@
   outliers: the same optimum (or a lower cost) in fewer steps, and nothing changes where it is off;
 * ``adjust(points_of=…)`` (local bundle adjustment over the points of the moving frames): the
   points seen by held frames alone stay, the moving poses come out as with every point;
-* the SIFT pair matching on worker threads returns what one thread returns.
+* the SIFT pair matching on worker threads returns what one thread returns;
+* the Gauss–Newton model's decrease read off the solved system equals the one through ``J δ``;
+* ``sfm/parallel.py``'s forked map: the serial answer in order, a failed child's share redone here,
+  and working inside a daemonic (billiard, Celery prefork) worker where ``multiprocessing`` refuses;
+  the focal search and the fragments on two processes give what one gives.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Iterator
 
 import cv2
@@ -21,10 +26,14 @@ from numpy.typing import NDArray
 
 from tests.fixtures import arc_scene
 from tests.test_bundle import ring_scene
-from worker.pipeline.sfm import bundle, matching
+from tests.test_sfm_parts import aligned_errors
+from worker.pipeline.sfm import bundle, export, matching, parallel
 from worker.pipeline.sfm.adjust import adjust
 from worker.pipeline.sfm.bundle import BundleLayout, BundleOptions, bundle_adjust, rotations_from_rvecs
+from worker.pipeline.sfm.fragments import calibrate_fragments
+from worker.pipeline.sfm.incremental import GrowOptions
 from worker.pipeline.sfm.reconstruction import Reconstruction
+from worker.pipeline.sfm.selfcal import search_focal
 from worker.pipeline.sfm.threads import blas_threads
 
 
@@ -192,3 +201,141 @@ def test_threaded_sift_tracks_equal_one_thread(monkeypatch: pytest.MonkeyPatch) 
     assert len(one.track) > 200 and one.pairs == two.pairs
     for a, b in ((one.track, two.track), (one.frame, two.frame), (one.xy, two.xy)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_solved_model_decrease_equals_the_jacobian_one() -> None:
+    """``½ (λ δᵀDδ − gᵀδ)`` of the solved step is ``−(gᵀδ + ½ δᵀHδ)`` through ``J δ`` (ring scene
+    perturbed, f and k1 free, several dampings, k1 held by the active set in one)."""
+    problem = ring_scene(n_cams=8, n_pts=200, seed=7)
+    lay = BundleLayout(problem, BundleOptions(refine=frozenset({"f", "k1"})))
+    lin = lay.linearise(lay.x0 + 1e-3 * np.random.default_rng(7).standard_normal(lay.n_params))
+    normal = bundle._NormalEquations(lay, lin, bundle._robust("huber", lin.e, 1.0))
+    for lam, held in ((1e-3, False), (1e-8, False), (10.0, True)):
+        active = np.ones(lay.n_camera_side, bool)
+        active[1] = not held
+        step = normal.solve(lam, active)
+        assert step is not None and (step[1] == 0.0) == held
+        through_j = normal.model_decrease(step)
+        assert through_j > 0
+        assert normal.solved_decrease == pytest.approx(through_j, rel=1e-8)
+
+
+def _square(x: int) -> tuple[int, int]:
+    return x * x, os.getpid()
+
+
+@pytest.mark.parametrize(("n", "processes"), [(0, 2), (1, 2), (5, 1), (5, 2), (6, 3), (3, 8)])
+def test_fork_map_is_the_serial_map(n: int, processes: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    out = parallel.fork_map(_square, list(range(n)), processes)
+    assert [v for v, _ in out] == [x * x for x in range(n)]
+    pids = {pid for _, pid in out}
+    assert (len(pids) > 1) == (n > 1 and processes > 1)  # the work was shared between processes
+    assert parallel.shares(6, 2) == [[0, 2, 4], [1, 3, 5]] and parallel.shares(2, 5) == [[0], [1]]
+
+
+def test_fork_map_redoes_a_failed_childs_share(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A child that raises (or dies) does not lose its items: this process computes them."""
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    me = os.getpid()
+
+    def only_here(x: int) -> int:
+        if os.getpid() != me:
+            if x == 1:
+                raise RuntimeError("child failure")
+            os._exit(3)  # a child that dies without reporting
+        return 10 * x
+
+    assert parallel.fork_map(only_here, [0, 1, 2, 3], 3) == [0, 10, 20, 30]
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 1)  # one core: no fork at all
+    assert {pid for _, pid in parallel.fork_map(_square, [1, 2, 3], 2)} == {me}
+    assert parallel.fork_map(lambda x: x + 1, [1, 2], 2) == [2, 3]  # a lambda: nothing is pickled but results
+
+
+def _in_daemonic_worker(n: int) -> tuple[str, list[int], int, int]:
+    """Runs in a billiard pool worker (as a Celery prefork child): multiprocessing's refusal, then fork_map."""
+    import multiprocessing
+
+    try:
+        child = multiprocessing.Process(target=os.getpid)
+        child.start()
+        child.join()
+        refused = "started"
+    except AssertionError as exc:
+        refused = str(exc)
+    out = parallel.fork_map(_square, list(range(n)), 2)
+    return refused, [v for v, _ in out], len({pid for _, pid in out}), os.getpid()
+
+
+def test_fork_map_inside_a_celery_prefork_child() -> None:
+    """Celery's prefork pool runs tasks in daemonic billiard processes, where ``multiprocessing``
+    (billiard sets its current process) refuses to start children; the forked map still shares
+    the work and returns the serial answer there."""
+    billiard = pytest.importorskip("billiard")
+    with billiard.Pool(1) as pool:
+        refused, values, n_pids, worker = pool.apply(_in_daemonic_worker, (6,))
+    assert "daemonic processes are not allowed to have children" in refused
+    assert values == [x * x for x in range(6)] and n_pids == min(2, os.cpu_count() or 1) and worker != os.getpid()
+
+
+def test_focal_search_on_two_processes_equals_one() -> None:
+    scene = arc_scene(n_frames=6, step_deg=5.0, n_points=300, seed=5)
+    table = scene.tracks(0.5, seed=5)
+    w, h = scene.size
+    one = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=1)
+    two = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=2)
+    assert one == two
+    assert abs(one.focal_px / scene.params[0] - 1) < 0.25  # the grid (0.6 … 8.5 widths) brackets 800 px
+
+
+def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes() -> None:
+    """Three overlapping fragments of an arc: after the first, the others from its focal length;
+    one or two processes give the same fragments, each accurate (true focal 800 px, started at 860)."""
+    scene = arc_scene(n_frames=16, step_deg=4.0, n_points=500, half_width=2.0, seed=9)
+    table = scene.tracks(0.3, seed=9)
+    frags = [list(range(0, 7)), list(range(4, 11)), list(range(8, 16))]
+    start = scene.params.copy()
+    start[0] = 860.0
+    one = calibrate_fragments(table, frags, start, GrowOptions(), processes=1, parallel=True)
+    two = calibrate_fragments(table, frags, start, GrowOptions(), processes=2, parallel=True)
+    for a, b, frames in zip(one, two, frags, strict=True):
+        assert a.result is not None and b.result is not None and a.index == b.index
+        assert a.registered == b.registered and sorted(a.registered) == frames
+        np.testing.assert_array_equal(a.result.recon.rvecs, b.result.recon.rvecs)
+        np.testing.assert_array_equal(a.result.recon.points, b.result.recon.points)
+        assert abs(a.focal_px / 800.0 - 1) < 0.02, a.focal_px
+        size = scene.centres().std(axis=0).sum()
+        rot, centre = aligned_errors(a.result.recon, scene, np.asarray(frames), size=size)
+        assert rot < 0.2 and centre < 5e-3, (rot, centre)
+
+
+def test_colours_sampled_ahead_equal_the_model_readers() -> None:
+    """``to_model`` with the observations' colours sampled beforehand (``observation_colours``, the
+    stage's background thread) writes the same points, colours and tracks as reading the images;
+    a colour comes from the first listed key-frame that sees the point."""
+    scene = arc_scene(n_frames=6, step_deg=5.0, n_points=300, seed=3)
+    table = scene.tracks(0.0)
+    recon = Reconstruction.empty(table, scene.params)
+    for f in range(6):
+        recon.set_pose(f, scene.R[f], scene.t[f])
+    recon.points[:] = scene.points
+    recon.has_point[:] = True
+    rng = np.random.default_rng(3)
+    w, h = scene.size
+    images = {f: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for f in range(6)}
+    names = [f"f{i}.png" for i in range(6)]
+    kf = [4, 0, 2]
+    read = export.to_model(table, recon, names, w, h, kf, images.__getitem__)
+    ahead = export.to_model(
+        table, recon, names, w, h, kf, obs_rgb=export.observation_colours(table, kf, images.__getitem__)
+    )
+    assert read.points.keys() == ahead.points.keys() and len(read.points) > 250
+    for pid, a in read.points.items():
+        b = ahead.points[pid]
+        assert a.rgb == b.rgb and a.error == pytest.approx(b.error, abs=1e-15)
+        np.testing.assert_array_equal(a.track, b.track)
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+    t = 7  # seen by frame 4 (first in kf): its colour is frame 4's pixel at its observation there
+    o = table.frame_obs(4)[table.frame_tracks(4) == t][0]
+    x, y = np.rint(table.xy[o]).astype(int)
+    assert read.points[t + 1].rgb == tuple(int(c) for c in images[4][y, x])

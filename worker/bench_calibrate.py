@@ -38,6 +38,7 @@ from worker.pipeline.configs import JobOptions
 from worker.pipeline.evaluate import compare_poses, focal_error, poses_by_name
 from worker.pipeline.inputs import import_source
 from worker.pipeline.runner import StageError, run_stage
+from worker.pipeline.sfm.parallel import children_cpu_s
 from worker.pipeline.workspace import Workspace, read_json
 
 
@@ -161,7 +162,7 @@ def bench_case(datasets: Path, case: Case, keep: Path | None, options: JobOption
             "ingest_s": round(t1 - t0, 3) if not ingest.skipped else None,
             "track_s": round(t2 - t1, 3) if not track.skipped else None,
         }
-        cpu0 = time.process_time()
+        cpu0 = time.process_time() + children_cpu_s()  # the forked children too
         try:
             report = run_stage(root, "calibrate", options, force=True).report
         except StageError as exc:
@@ -170,7 +171,7 @@ def bench_case(datasets: Path, case: Case, keep: Path | None, options: JobOption
             return result
         result |= {
             "calibrate_s": round(time.perf_counter() - t2, 3),
-            "calibrate_cpu_s": round(time.process_time() - cpu0, 3),
+            "calibrate_cpu_s": round(time.process_time() + children_cpu_s() - cpu0, 3),
             "registered": report["registered"],
             "keyframes": report.get("keyframe_count"),
             "mean_px": report["reprojection"]["mean_px"],

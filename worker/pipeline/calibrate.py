@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -48,13 +49,14 @@ from worker.pipeline.runner import StageError
 from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty, reject_outliers
 from worker.pipeline.sfm.bridge import BridgeOptions, bridge_fragments
 from worker.pipeline.sfm.camera import default_params
-from worker.pipeline.sfm.export import to_model
+from worker.pipeline.sfm.export import observation_colours, to_model
 from worker.pipeline.sfm.fragments import Fragment, calibrate_fragments, split_fragments
 from worker.pipeline.sfm.incremental import GrowOptions
 from worker.pipeline.sfm.keyframes import Keyframe, KeyframeOptions, select_keyframes
 from worker.pipeline.sfm.loop import ImageFn, LoopOptions, close_loop, frame_reader
 from worker.pipeline.sfm.matching import SiftCache, sift_tracks
 from worker.pipeline.sfm.merge import merge_fragments
+from worker.pipeline.sfm.parallel import children_cpu_s
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.register import Registration, register_frames
 from worker.pipeline.sfm.selfcal import choose_distortion, choose_principal_point, image_radius, search_focal
@@ -86,8 +88,14 @@ HISTOGRAM_EDGES_PX = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.
 """Bins of the reported reprojection-error histogram (px); the last bin is open."""
 
 
+def cpu_s() -> float:
+    """CPU seconds of this process (all its threads) and of its waited-for children (the forked
+    processes of ``sfm/parallel.py``)."""
+    return time.process_time() + children_cpu_s()
+
+
 class Timer:
-    """Wall time and CPU time (this process, all its threads) of each named step."""
+    """Wall time and CPU time (:func:`cpu_s`: this process, its threads and children) of each named step."""
 
     def __init__(self) -> None:
         self.times: dict[str, float] = {}
@@ -95,12 +103,12 @@ class Timer:
 
     @contextmanager
     def step(self, name: str) -> Iterator[None]:
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu_s()
         try:
             yield
         finally:
             self.times[name] = round(self.times.get(name, 0.0) + time.perf_counter() - t0, 3)
-            self.cpu[name] = round(self.cpu.get(name, 0.0) + time.process_time() - c0, 3)
+            self.cpu[name] = round(self.cpu.get(name, 0.0) + cpu_s() - c0, 3)
 
 
 def error_stats(errors: NDArray[np.float64]) -> dict[str, Any]:
@@ -476,7 +484,7 @@ def run(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -> dict
 def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -> dict[str, Any]:
     """The body of :func:`run`."""
     timer = Timer()
-    t_start, c_start = time.perf_counter(), time.process_time()
+    t_start, c_start = time.perf_counter(), cpu_s()
     frames = load_frames(root)
     index = json.loads((root / "frames" / "index.json").read_text())
     width, height = int(index["width"]), int(index["height"])
@@ -536,7 +544,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         else:
             progress(0.1, "searching the focal length")
             first = max(fragments, key=len)
-            search = search_focal(table, first[:SEARCH_KEYFRAMES], width, height, gopts)
+            search = search_focal(table, first[:SEARCH_KEYFRAMES], width, height, gopts, processes=cfg.processes)
             focal0 = search.focal_px
             search_info = {
                 "keyframes": list(search.frames),
@@ -550,7 +558,16 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         def frag_progress(fraction: float, message: str) -> None:
             progress(0.2 + 0.4 * fraction, message)
 
-        calibrated = calibrate_fragments(table, fragments, params0, gopts, frag_progress, usable=~loop_obs)
+        calibrated = calibrate_fragments(
+            table,
+            fragments,
+            params0,
+            gopts,
+            frag_progress,
+            usable=~loop_obs,
+            processes=cfg.processes,
+            parallel=cfg.parallel_fragments,
+        )
         if not is_video:
             calibrated += leftover_fragments(table, kf, calibrated, params0, gopts)
     for frag in calibrated:
@@ -585,6 +602,10 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         merged.obs_ok &= table.track >= n_tracked
         merged.drop_weak_points(table)
 
+    # the points' colours: the key-frames read on a background thread while the adjustments run
+    colour_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colour")
+    colours = colour_pool.submit(observation_colours, table, kf, _colour_reader(frames.paths))
+    colour_pool.shutdown(wait=False)
     refine = frozenset({"f"})
     with timer.step("global_ba"):
         progress(0.65, "global bundle adjustment")
@@ -653,8 +674,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
 
     with timer.step("write"):
         progress(0.97, "writing the model")
-        colour = _colour_reader(frames.paths)
-        model = to_model(table, merged, frames.names, width, height, kf, colour)
+        model = to_model(table, merged, frames.names, width, height, kf, obs_rgb=colours.result())
         write_text(model, out / "calibration")
 
     errors = frame_errors(table, merged)
@@ -703,7 +723,7 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         "keyframe_rmse_px": key_rmse,
         "failures": failures,
         "timings_s": timer.times | {"total": round(time.perf_counter() - t_start, 3)},
-        "timings_cpu_s": timer.cpu | {"total": round(time.process_time() - c_start, 3)},
+        "timings_cpu_s": timer.cpu | {"total": round(cpu_s() - c_start, 3)},
     }
 
 

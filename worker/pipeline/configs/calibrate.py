@@ -121,6 +121,20 @@ class CalibrateConfig(StageConfig):
     keyframe_sift_min_observations: int = Field(40, ge=0)
     """Fewest SIFT observations in every key-frame for ``keyframe_sift_only`` to apply."""
 
+    processes: int = Field(2, ge=1, le=64)
+    """Processes for the calibration's independent Python-bound work: the focal-search trials and,
+    with ``parallel_fragments``, the fragments after the first (``sfm/parallel.py``: forked, since a
+    Celery prefork worker's daemonic children may not start ``multiprocessing`` children). Any
+    number gives the same result; 1 runs everything in this process. templeRing on 2 cores: focal
+    search 1.7 → 0.85 s, fragments 2.1 → 1.4 s."""
+
+    parallel_fragments: bool = True
+    """Calibrate the first fragment, then the others independently of each other (on
+    ``processes`` processes), each starting from the first one's refined focal length; otherwise
+    each fragment starts from the median focal length of those before it, one after the other.
+    The benchmark's figures with it: templeRing and synthetic_stele the same, dinoRing's centre
+    0.4960 → 0.4974 %, focal −0.759 → −0.763 %."""
+
     bundle_all_frames: bool = True
     """After registering the non-key frames, run one more bundle adjustment over every frame
     (otherwise the non-key frames get a motion-only adjustment only)."""

@@ -302,11 +302,8 @@ class _SchurChunks:
 
     def __init__(self, cam: NDArray[np.intp], pt: NDArray[np.intp], ncol: NDArray[np.int_], row0: NDArray[np.intp]):
         self.n = int(ncol.sum())
-        m, i, j = (a.reshape(-1) for a in np.meshgrid(np.arange(len(cam)), np.arange(6), np.arange(3), indexing="ij"))
-        live = i < ncol[cam[m]]
-        m, i, j = m[live], i[live], j[live]
-        obs = np.flatnonzero(ncol[cam] > 0)
         self.chunks: list[tuple[slice | NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], int]] = []
+        obs = np.flatnonzero(ncol[cam] > 0)
         if len(obs) == 0:
             return
         obs = obs[np.lexsort((cam[obs], pt[obs]))]
@@ -322,22 +319,36 @@ class _SchurChunks:
         rank[points[order]] = np.arange(len(points))
         chunk_of_rank = _chunk_ids(counts[order], octave[order], median_cam[order])
         start_rank = np.searchsorted(chunk_of_rank, chunk_of_rank)  # first rank of each rank's chunk
-        r = rank[pt[m]]
-        entry_chunk = chunk_of_rank[r]
-        by_chunk = np.argsort(entry_chunk, kind="stable")
-        edges = np.searchsorted(entry_chunk[by_chunk], np.arange(chunk_of_rank.max() + 2))
-        rows_all = row0[cam[m]] + i
-        cols_all = 3 * (r - start_rank[r]) + j
-        for c in range(len(edges) - 1):
-            e = by_chunk[edges[c] : edges[c + 1]]
-            rows, local = np.unique(rows_all[e], return_inverse=True)
-            width = int(cols_all[e].max()) + 1
-            sel = (m[e] * 6 + i[e]) * 3 + j[e]
-            lo, hi = int(rows[0]), int(rows[-1]) + 1
-            if hi - lo <= _BAND_SLACK * len(rows):  # a band: one slice update, no scattered writes
-                self.chunks.append((slice(lo, hi), sel, (rows_all[e] - lo) * width + cols_all[e], width))
+        # the observations of free cameras, by chunk; each expands to its ncol × 3 entries (i, j)
+        r = rank[pt[obs]]
+        by_chunk = np.argsort(chunk_of_rank[r], kind="stable")
+        obs, r = obs[by_chunk], r[by_chunk]
+        c_obs = cam[obs]
+        col_base = 3 * (r - start_rank[r])
+        obs_edges = np.searchsorted(chunk_of_rank[r], np.arange(chunk_of_rank.max() + 2))
+        i18, j18 = np.repeat(np.arange(6), 3), np.tile(np.arange(3), 6)
+        live = i18[None, :] < ncol[c_obs][:, None]  # (n, 18)
+        ent = np.broadcast_to(np.arange(len(obs))[:, None], live.shape)[live]  # entry -> row of obs
+        ent_i, ent_j = np.broadcast_to(i18, live.shape)[live], np.broadcast_to(j18, live.shape)[live]
+        sel_all = obs[ent] * 18 + ent_i * 3 + ent_j
+        col_all = col_base[ent] + ent_j
+        ent_edges = np.r_[0, np.cumsum(live.sum(axis=1))][obs_edges]
+        slot = np.zeros(len(ncol), np.intp)  # first local row of each camera in the chunk at hand
+        for c in range(len(obs_edges) - 1):
+            o_lo, o_hi, e_lo, e_hi = int(obs_edges[c]), int(obs_edges[c + 1]), int(ent_edges[c]), int(ent_edges[c + 1])
+            cams = np.unique(c_obs[o_lo:o_hi])
+            widths = ncol[cams]
+            n_rows = int(widths.sum())
+            width = int(col_base[o_lo:o_hi].max()) + 3
+            lo, hi = int(row0[cams[0]]), int(row0[cams[-1]] + widths[-1])
+            e_cam, e_i = c_obs[ent[e_lo:e_hi]], ent_i[e_lo:e_hi]
+            sel, cols = sel_all[e_lo:e_hi], col_all[e_lo:e_hi]
+            if hi - lo <= _BAND_SLACK * n_rows:  # a band: one slice update, no scattered writes
+                self.chunks.append((slice(lo, hi), sel, (row0[e_cam] + e_i - lo) * width + cols, width))
             else:
-                self.chunks.append((rows, sel, local.reshape(-1) * width + cols_all[e], width))
+                slot[cams] = np.r_[0, np.cumsum(widths)[:-1]]
+                rows = (row0[cams, None] + np.arange(6)[None, :])[np.arange(6)[None, :] < widths[:, None]]
+                self.chunks.append((rows.astype(np.intp), sel, (slot[e_cam] + e_i) * width + cols, width))
 
     def accumulate(self, Y: NDArray[np.float64]) -> NDArray[np.float64]:
         """(n, n) ``Σ_p Y_p Y_pᵀ`` of per-observation (M, 6, 3) blocks ``Y``, both triangles."""
@@ -367,6 +378,8 @@ class _Linearisation(NamedTuple):
     Jk: NDArray[np.float64]  # (M, 2, k) ∂e/∂(free intrinsics)
     Jc: NDArray[np.float64]  # (M, 2, 6) ∂e/∂(r, centre params) of the camera (zero where held)
     Jp: NDArray[np.float64]  # (M, 2, 3) ∂e/∂X
+    xc: NDArray[np.float64]  # (M, 3) camera-frame points
+    Rm: NDArray[np.float64]  # (M, 3, 3) rotation of each observation's camera
 
 
 class BundleLayout:
@@ -437,6 +450,10 @@ class BundleLayout:
         ncol = np.where(pose_held, 0, 6)
         if self.scale_cam >= 0:
             ncol[self.scale_cam] = 5
+        self._scale_obs = np.flatnonzero(cam == self.scale_cam)
+        """(K,) the observations of the scale-holding camera (none without one)."""
+        self._held_obs = np.flatnonzero(ncol[cam] == 0)
+        """(K,) the observations of held cameras (zero camera Jacobian)."""
         self.col0 = (k + np.concatenate([[0], np.cumsum(ncol)[:-1]])).astype(np.intp)
         self.ncol = ncol
         self.n_camera_side = int(k + ncol.sum())
@@ -511,28 +528,32 @@ class BundleLayout:
 
     # -- residuals and Jacobian ----------------------------------------------------------------
 
-    def linearise(self, x: NDArray[np.float64], jac: bool = True) -> _Linearisation:
-        """Residuals at ``x`` and (when ``jac``) their Jacobian blocks per observation."""
+    def linearise(self, x: NDArray[np.float64], jac: bool = True, at: _Linearisation | None = None) -> _Linearisation:
+        """Residuals at ``x`` and (when ``jac``) their Jacobian blocks per observation; ``at``: the
+        residuals-only linearisation at this same ``x``, whose camera-frame points are reused."""
         params, rvecs, centres, dcda, points = self._unpack(x)
-        R = rotations_from_rvecs(rvecs)
-        Rm = R[self.cam]
-        xc = np.einsum("mij,mj->mi", Rm, points[self.pt] - centres[self.cam])
-        rad = _radial(params, xc, jac)
-        e = rad.uv - self.xy
-        behind = int(np.count_nonzero(~(xc[:, 2] > 0)))
+        if at is not None:
+            e, behind, xc, Rm = at.e, at.behind, at.xc, at.Rm
+            rad = _radial(params, xc, jac)
+        else:
+            Rm = rotations_from_rvecs(rvecs)[self.cam]
+            xc = np.einsum("mij,mj->mi", Rm, points[self.pt] - centres[self.cam])
+            rad = _radial(params, xc, jac)
+            e = rad.uv - self.xy
+            behind = int(np.count_nonzero(~(xc[:, 2] > 0)))
         if not jac:
-            return _Linearisation(e, behind, np.empty((0, 2, 0)), np.empty((0, 2, 6)), np.empty((0, 2, 3)))
+            return _Linearisation(e, behind, np.empty((0, 2, 0)), np.empty((0, 2, 6)), np.empty((0, 2, 3)), xc, Rm)
         # ∂e/∂r = ∂e/∂x_c · (−[x_c]_x J_l(r)): row a ↦ (x_c × a)ᵀ J_l
         Jc = np.empty((self.n_obs, 2, 6))
-        Jc[:, :, :3] = np.cross(xc[:, None, :], rad.d_xc) @ left_jacobians(rvecs)[self.cam]
+        Jc[:, :, :3] = _cross_rows(xc, rad.d_xc) @ left_jacobians(rvecs)[self.cam]
         Jp = rad.d_xc @ Rm  # ∂e/∂X = ∂e/∂x_c R, and ∂e/∂C = −∂e/∂X
         Jc[:, :, 3:] = -Jp
         if self.scale_cam >= 0:
-            s = self.cam == self.scale_cam
+            s = self._scale_obs
             Jc[s, :, 3:5] = Jc[s, :, 3:] @ dcda
             Jc[s, :, 5] = 0.0
-        Jc[self.ncol[self.cam] == 0] = 0.0
-        return _Linearisation(e, behind, rad.d_params[:, :, self.free_intrinsics], Jc, Jp)
+        Jc[self._held_obs] = 0.0
+        return _Linearisation(e, behind, rad.d_params[:, :, self.free_intrinsics], Jc, Jp, xc, Rm)
 
     def residuals(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """(2 M,) float64 residuals ``projected − observed``: (u, v) of observation 0, then 1, …"""
@@ -611,6 +632,8 @@ class _NormalEquations:
         d_p = np.maximum(d_p, 1e-12 * d_p.max(axis=1, keepdims=True))
         d_p[~lay.point_observed] = 1.0
         self.D_p = d_p
+        self.solved_decrease = 0.0
+        """The model's decrease for the last step :meth:`solve` returned."""
 
     def _pad(self, d_cc: NDArray[np.float64]) -> NDArray[np.float64]:
         """(C, 6) per-camera slots of compact camera parameters (zero where held)."""
@@ -670,10 +693,18 @@ class _NormalEquations:
         back = self.g_p + wt_d + np.einsum("pij,i->pj", self.Wk, d_a[:k])
         d_p = -np.einsum("pij,pj->pi", Vinv, back)
         step = np.concatenate([d_a, d_p.reshape(-1)])
-        return step if np.all(np.isfinite(step)) else None
+        if not np.all(np.isfinite(step)):
+            return None
+        # the model's decrease from the system itself: H δ = −g − λ D δ on the solved rows (δ = 0
+        # on the others), so −(gᵀδ + ½ δᵀ H δ) = ½ (λ δᵀ D δ − gᵀδ), without a product with J
+        g_d = float(self.g_a @ d_a) + float(self.g_p.reshape(-1) @ d_p.reshape(-1))
+        damp = float(self.D_a @ (d_a * d_a)) + float(np.sum(self.D_p * d_p * d_p))
+        self.solved_decrease = 0.5 * (lam * damp - g_d)
+        return step
 
     def model_decrease(self, step: NDArray[np.float64]) -> float:
-        """Decrease ``−(gᵀδ + ½ δᵀ H δ)`` of the Gauss–Newton model for ``step``."""
+        """Decrease ``−(gᵀδ + ½ δᵀ H δ)`` of the Gauss–Newton model for any ``step`` (through ``J δ``;
+        for the step :meth:`solve` returned, :attr:`solved_decrease` is the same to round-off)."""
         lay, k, n = self.lay, self.lay.k, self.lay.n_camera_side
         d_p = step[n:].reshape(-1, 3)
         Jd = (
@@ -719,6 +750,18 @@ def _cholesky3_inverse(V: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDA
     Vinv[:, 1, 2] = Vinv[:, 2, 1] = m21 * m22
     Vinv[:, 2, 2] = m22 * m22
     return Linv, Vinv
+
+
+def _cross_rows(v: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(M, 2, 3) cross products ``v_m × a_mr`` of (M, 3) vectors with the two rows of (M, 2, 3)
+    blocks, element-wise (``np.cross`` with broadcasting spends most of its time arranging axes)."""
+    v0, v1, v2 = v[:, 0, None], v[:, 1, None], v[:, 2, None]
+    a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+    out = np.empty_like(a)
+    out[:, :, 0] = v1 * a2 - v2 * a1
+    out[:, :, 1] = v2 * a0 - v0 * a2
+    out[:, :, 2] = v0 * a1 - v1 * a0
+    return out
 
 
 def _gram3(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -804,7 +847,7 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
             success, message = True, "zero residual"
             break
         if len(lin.Jc) != lay.n_obs:  # trial points are evaluated without the Jacobian
-            lin = lay.linearise(x)
+            lin = lay.linearise(x, at=lin)
         normal = _NormalEquations(lay, lin, rob)
         active = np.ones(lay.n_camera_side, dtype=bool)
         g = normal.g_a
@@ -820,7 +863,9 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
                     break
                 continue
             x_new = x + step
-            x_new[bounded] = np.clip(x_new[bounded], -lay.k_bounds, lay.k_bounds)
+            clipped = np.clip(x_new[bounded], -lay.k_bounds, lay.k_bounds)
+            exact = bool(np.array_equal(clipped, x_new[bounded]))  # the step solves the damped system
+            x_new[bounded] = clipped
             step = x_new - x
             small = float(np.linalg.norm(step)) <= _XTOL * (_XTOL + float(np.linalg.norm(x)))
             lin_new = lay.linearise(x_new, jac=False)
@@ -829,7 +874,7 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions = BundleOptions
             cost_new = rob_new.cost
             if lin_new.behind > lin.behind or not np.isfinite(cost_new):
                 cost_new = np.inf
-            predicted = normal.model_decrease(step)
+            predicted = normal.solved_decrease if exact else normal.model_decrease(step)
             ratio = (rob.cost - cost_new) / predicted if predicted > 0 else -1.0
             if _TRACE:
                 print(f"nfev={nfev} cost={rob.cost:.6g} new={cost_new:.6g} ratio={ratio:.3f} lam={lam:.2e}")

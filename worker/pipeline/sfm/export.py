@@ -45,19 +45,35 @@ def track_points(
     points: dict[int, Point3D] = {}
     if len(obs) == 0:
         return points
+    # every per-point quantity at once; the loop below only slices them
     starts = np.flatnonzero(np.r_[True, tracks[1:] != tracks[:-1]])
-    for s, e in zip(starts, [*starts[1:], len(tracks)], strict=True):
-        t = int(tracks[s])
-        rows = np.stack([image_id[table.frame[obs[s:e]]], kp_index[obs[s:e]]], axis=1)
-        colour = (0, 0, 0) if rgb is None else (int(rgb[t, 0]), int(rgb[t, 1]), int(rgb[t, 2]))
-        points[t + 1] = Point3D(
-            point3d_id=t + 1,
-            xyz=recon.points[t].copy(),
-            rgb=colour,
-            error=float(err[obs[s:e]].mean()),
-            track=rows.astype(np.int64),
-        )
+    ends = np.r_[starts[1:], len(tracks)]
+    rows = np.stack([image_id[table.frame[obs]], kp_index[obs]], axis=1).astype(np.int64)
+    errors = (np.add.reduceat(err[obs], starts) / (ends - starts)).tolist()
+    ids = tracks[starts]
+    xyz = recon.points[ids]
+    colours = np.zeros((len(ids), 3), np.int64) if rgb is None else np.asarray(rgb)[ids].astype(np.int64)
+    for k, (t, s, e, c, error) in enumerate(
+        zip(ids.tolist(), starts.tolist(), ends.tolist(), colours.tolist(), errors, strict=True)
+    ):
+        points[t + 1] = Point3D(point3d_id=t + 1, xyz=xyz[k], rgb=(c[0], c[1], c[2]), error=error, track=rows[s:e])
     return points
+
+
+def observation_colours(table: TrackTable, frames: Sequence[int], colour: ColourFn) -> NDArray[np.uint8]:
+    """(M, 3) uint8 RGB of every observation in ``frames`` at its nearest pixel of ``colour(f)``
+    (zero elsewhere): what :func:`to_model` samples, computed from the table alone, so that the stage
+    can read the images on a background thread while it still adjusts."""
+    out = np.zeros((table.n_obs, 3), np.uint8)
+    for f in frames:
+        obs = table.frame_obs(int(f))
+        if len(obs) == 0:
+            continue
+        img = colour(int(f))
+        x = np.clip(np.rint(table.xy[obs, 0]).astype(int), 0, img.shape[1] - 1)
+        y = np.clip(np.rint(table.xy[obs, 1]).astype(int), 0, img.shape[0] - 1)
+        out[obs] = img[y, x]
+    return out
 
 
 def to_model(
@@ -68,9 +84,11 @@ def to_model(
     height: int,
     colour_frames: Sequence[int] = (),
     colour: ColourFn | None = None,
+    obs_rgb: NDArray[np.uint8] | None = None,
 ) -> Model:
     """The model of ``recon`` (see the module docstring). A point's colour is sampled (nearest
-    pixel) in the first of ``colour_frames`` that observes it, when ``colour`` is given."""
+    pixel) in the first of ``colour_frames`` that observes it, when ``colour`` is given, or taken
+    from ``obs_rgb``, (M, 3) uint8 :func:`observation_colours` of those frames."""
     camera = CameraModel(camera_id=1, width=width, height=height, params=recon.params.copy())
     active = active_observations(table, recon)
     kp_index = np.full(table.n_obs, -1, np.int64)
@@ -93,16 +111,20 @@ def to_model(
     err[obs] = recon.errors(table, obs)
     tracks = table.track[obs]
     rgb = np.zeros((table.n_tracks, 3), np.int64)
-    if colour is not None:
+    if colour is not None or obs_rgb is not None:
         done = np.zeros(table.n_tracks, bool)
         for f in colour_frames:
             sel = obs[(table.frame[obs] == f) & ~done[tracks]]
             if len(sel) == 0:
                 continue
-            img = colour(int(f))
-            x = np.clip(np.rint(table.xy[sel, 0]).astype(int), 0, img.shape[1] - 1)
-            y = np.clip(np.rint(table.xy[sel, 1]).astype(int), 0, img.shape[0] - 1)
-            rgb[table.track[sel]] = img[y, x]
+            if obs_rgb is not None:
+                rgb[table.track[sel]] = obs_rgb[sel]
+            else:
+                assert colour is not None
+                img = colour(int(f))
+                x = np.clip(np.rint(table.xy[sel, 0]).astype(int), 0, img.shape[1] - 1)
+                y = np.clip(np.rint(table.xy[sel, 1]).astype(int), 0, img.shape[0] - 1)
+                rgb[table.track[sel]] = img[y, x]
             done[table.track[sel]] = True
     points = track_points(table, recon, active, kp_index, np.arange(table.n_frames, dtype=np.int64) + 1, err, rgb)
     return Model(cameras={1: camera}, images=images, points=points)

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.pipeline.sfm.incremental import GrowOptions, GrowResult, grow
+from worker.pipeline.sfm.parallel import fork_map
 from worker.pipeline.sfm.tracks import TrackTable
 
 
@@ -73,27 +74,50 @@ def calibrate_fragments(
     progress: Callable[[float, str], None] | None = None,
     refine_focal: bool = True,
     usable: NDArray[np.bool_] | None = None,
+    processes: int = 1,
+    parallel: bool = False,
 ) -> list[Fragment]:
     """Calibrate each fragment starting from the intrinsics ``params``; with ``refine_focal`` each
     fragment refines f in its final adjustment and the next fragment starts from the median focal
-    length so far. ``usable``: observations the fragments may use (see :func:`grow`)."""
-    out: list[Fragment] = []
-    focals: list[float] = []
-    for i, frames in enumerate(fragments):
+    length so far. ``usable``: observations the fragments may use (see :func:`grow`).
+
+    ``parallel``: the first fragment alone, then the others independently (on ``processes``
+    processes, ``sfm/parallel.py``), each from the first one's focal length instead of the median
+    of all before it; the result does not depend on ``processes``."""
+    gopts = replace(opts, refine=frozenset({"f"}) if refine_focal else frozenset())
+
+    def run(i: int, frames: Sequence[int], focals: list[float]) -> Fragment:
         start = params.copy()
         if focals:
             start[0] = float(np.median(focals))
-        gopts = replace(opts, refine=frozenset({"f"}) if refine_focal else frozenset())
         res = grow(table, frames, start, gopts, usable)
         frag = Fragment(i, list(frames), res)
         if res is None:
             frag.notes.append("no pair of key-frames gave a usable relative pose")
         else:
             frag.focal_px = float(res.recon.params[0])
-            if len(res.frames) >= 3:
-                focals.append(frag.focal_px)
             if res.failed:
                 frag.notes.append(f"key-frames not registered: {res.failed}")
+        return frag
+
+    def usable_focal(frag: Fragment) -> list[float]:
+        return [frag.focal_px] if frag.result is not None and len(frag.result.frames) >= 3 else []
+
+    out: list[Fragment] = []
+    focals: list[float] = []
+    if parallel and len(fragments) > 2:
+        out.append(run(0, fragments[0], []))
+        focals = usable_focal(out[0])
+        if progress is not None:
+            progress(1 / len(fragments), f"fragment 1/{len(fragments)}")
+        rest = list(enumerate(fragments))[1:]
+        out += fork_map(lambda item: run(item[0], item[1], focals), rest, processes)
+        if progress is not None:
+            progress(1.0, f"fragment {len(fragments)}/{len(fragments)}")
+        return out
+    for i, frames in enumerate(fragments):
+        frag = run(i, frames, focals)
+        focals += usable_focal(frag)
         out.append(frag)
         if progress is not None:
             progress((i + 1) / len(fragments), f"fragment {i + 1}/{len(fragments)}")

@@ -10,6 +10,8 @@ New matches between the first and the last key-frames tie them together:
 
 The descriptors at the tracked points are computed once per end key-frame, and the end key-frames'
 SIFT features come from the caller's :class:`~worker.pipeline.sfm.matching.SiftCache` when given.
+The descriptions and then the pairs run on the matching's worker threads (OpenCV releases the GIL;
+each task has its own SIFT object, the results are gathered in order: the same as one thread).
 
 A verified match of track ``t`` (frame ``a``) to frame ``b`` becomes a new observation of ``t`` in
 ``b`` (and the other way round), so the points of the start are seen again at the end and the
@@ -26,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.sfm.matching import SiftCache, mutual_matches, sift_tracks
+from worker.pipeline.sfm.matching import SiftCache, _map, mutual_matches, sift_tracks
 from worker.pipeline.sfm.tracks import TrackTable
 from worker.pipeline.track import fit_fundamental
 
@@ -97,6 +99,10 @@ def _lk(a: NDArray[np.uint8], b: NDArray[np.uint8], p: NDArray[np.float64], gues
     return np.asarray(q, np.float64).reshape(-1, 2), np.asarray(st).reshape(-1).astype(bool)
 
 
+_Matched = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]
+"""(K,) track ids in ``a``, (K,) track ids in ``b``, (K, 2) their refined positions in ``b`` and in ``a``."""
+
+
 def match_frames(
     table: TrackTable,
     image: ImageFn,
@@ -105,7 +111,7 @@ def match_frames(
     opts: LoopOptions,
     sift: cv2.SIFT,
     described: dict[int, NDArray[np.float32]] | None = None,
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+) -> _Matched:
     """Verified matches between the tracked points of frames ``a`` and ``b``: (K,) track ids in
     ``a``, (K,) track ids in ``b``, (K, 2) refined positions of the ``a`` tracks in ``b`` and (K, 2)
     of the ``b`` tracks in ``a``. ``described``: a cache of each frame's (K, 128) float32
@@ -159,22 +165,31 @@ def close_loop(
     out = LoopResult(table)
     if n < 1:
         return out
-    sift = cv2.SIFT.create()
     tracks: list[NDArray[np.int64]] = []
     frames: list[NDArray[np.int64]] = []
     xys: list[NDArray[np.float64]] = []
-    described: dict[int, NDArray[np.float32]] = {}
-    for a in kf[:n]:
-        for b in kf[-n:]:
-            if table.n_shared(a, b) >= opts.min_matches:
-                continue
-            ta, tb, qb, qa = match_frames(table, image, a, b, opts, sift, described)
-            if len(ta) == 0:
-                continue
-            out.links.append((int(a), int(b), len(ta)))
-            tracks += [ta, tb]
-            frames += [np.full(len(ta), b, np.int64), np.full(len(tb), a, np.int64)]
-            xys += [qb, qa]
+    todo = [(a, b) for a in kf[:n] for b in kf[-n:] if table.n_shared(a, b) < opts.min_matches]
+    # the descriptors at the tracked points of every frame a pair will describe, then the pairs,
+    # each on the worker threads (OpenCV releases the GIL; results in order: the same as serial)
+    enough = {f for ab in todo for f in ab if len(table.frame_obs(f)) >= opts.min_matches}
+    need = sorted({f for ab in todo if set(ab) <= enough for f in ab})
+    grays = {f: image(f) for f in need}
+
+    def describe(f: int) -> NDArray[np.float32]:
+        return _describe(grays[f], table.xy[table.frame_obs(f)], opts.descriptor_size_px, cv2.SIFT.create())
+
+    described = dict(zip(need, _map(describe, need), strict=True))
+
+    def match(ab: tuple[int, int]) -> _Matched:
+        return match_frames(table, image, ab[0], ab[1], opts, cv2.SIFT.create(), dict(described))
+
+    for (a, b), (ta, tb, qb, qa) in zip(todo, _map(match, todo), strict=True):
+        if len(ta) == 0:
+            continue
+        out.links.append((int(a), int(b), len(ta)))
+        tracks += [ta, tb]
+        frames += [np.full(len(ta), b, np.int64), np.full(len(tb), a, np.int64)]
+        xys += [qb, qa]
     before = table.n_obs
     if tracks:
         table = table.with_observations(np.concatenate(tracks), np.concatenate(frames), np.concatenate(xys))

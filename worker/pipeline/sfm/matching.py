@@ -196,13 +196,24 @@ class SiftCache:
             self._store[key] = self._detect(self._equalised(key[0]), key[1])
         return self._store[key]
 
+    def _task(self, f: int, n: int) -> tuple[NDArray[np.uint8], Features]:
+        """Read, equalise (a CLAHE object of its own: the same image as the shared one's) and detect
+        frame ``f`` with budget ``n``: safe on a worker thread."""
+        gray = self._gray.get(f)
+        if gray is None:
+            gray = self.image(f)
+            if self.clahe is not None:
+                clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8))
+                gray = np.asarray(clahe.apply(gray), np.uint8)
+        return gray, self._detect(gray, n)
+
     def prefetch(self, frames: Sequence[int], max_features: int, threads: int | None = None) -> None:
         """Detect the features of ``frames`` not computed yet, on ``threads`` (default
-        :data:`THREADS`) worker threads (the images are read and equalised first, in this thread)."""
+        :data:`THREADS`) worker threads (each frame read and equalised on its task's thread too)."""
         n = int(max_features)
         todo = [f for f in dict.fromkeys(int(f) for f in frames) if (f, n) not in self._store]
-        grays = [self._equalised(f) for f in todo]
-        for f, feat in zip(todo, _map(lambda g: self._detect(g, n), grays, threads), strict=True):
+        for f, (gray, feat) in zip(todo, _map(lambda f: self._task(f, n), todo, threads), strict=True):
+            self._gray.setdefault(f, gray)
             self._store[(f, n)] = feat
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty
 from worker.pipeline.sfm.camera import default_params
 from worker.pipeline.sfm.incremental import GrowOptions, grow
+from worker.pipeline.sfm.parallel import fork_map
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.tracks import TrackTable
 
@@ -81,15 +82,20 @@ def search_focal(
     opts: GrowOptions,
     tau_px: float = 2.0,
     grid: Sequence[float] = FOCAL_GRID_WIDTHS,
+    processes: int = 1,
 ) -> FocalSearch:
-    """Best focal length for reconstructing ``frames`` (see the module docstring)."""
+    """Best focal length for reconstructing ``frames`` (see the module docstring); the grid's
+    trials are independent and run on ``processes`` processes (``sfm/parallel.py``: the same
+    result as one)."""
     side = float(max(width, height))
     held = replace(opts, refine=frozenset(), local_nfev=4, final_nfev=15, ftol=1e-4)
-    tried: list[tuple[float, float]] = []
-    for ratio in grid:
-        f = ratio * side
+
+    def trial(f: float) -> float:
         res = grow(table, frames, default_params(width, height, f), held)
-        tried.append((f, truncated_cost(table, res.recon, frames, tau_px) if res is not None else tau_px**2))
+        return truncated_cost(table, res.recon, frames, tau_px) if res is not None else float(tau_px**2)
+
+    focals = [ratio * side for ratio in grid]
+    tried = list(zip(focals, fork_map(trial, focals, processes), strict=True))
     costs = np.array([c for _, c in tried])
     i = int(np.argmin(costs))
     best = tried[i][0]
