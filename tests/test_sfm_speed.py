@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import tempfile
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -226,7 +229,7 @@ def _square(x: int) -> tuple[int, int]:
 
 @pytest.mark.parametrize(("n", "processes"), [(0, 2), (1, 2), (5, 1), (5, 2), (6, 3), (3, 8)])
 def test_fork_map_is_the_serial_map(n: int, processes: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    monkeypatch.setattr(parallel, "cores", lambda: 8)
     out = parallel.fork_map(_square, list(range(n)), processes)
     assert [v for v, _ in out] == [x * x for x in range(n)]
     pids = {pid for _, pid in out}
@@ -236,7 +239,7 @@ def test_fork_map_is_the_serial_map(n: int, processes: int, monkeypatch: pytest.
 
 def test_fork_map_redoes_a_failed_childs_share(monkeypatch: pytest.MonkeyPatch) -> None:
     """A child that raises (or dies) does not lose its items: this process computes them."""
-    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    monkeypatch.setattr(parallel, "cores", lambda: 8)
     me = os.getpid()
 
     def only_here(x: int) -> int:
@@ -247,9 +250,48 @@ def test_fork_map_redoes_a_failed_childs_share(monkeypatch: pytest.MonkeyPatch) 
         return 10 * x
 
     assert parallel.fork_map(only_here, [0, 1, 2, 3], 3) == [0, 10, 20, 30]
-    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 1)  # one core: no fork at all
+    monkeypatch.setattr(parallel, "cores", lambda: 1)  # one core: no fork at all
     assert {pid for _, pid in parallel.fork_map(_square, [1, 2, 3], 2)} == {me}
     assert parallel.fork_map(lambda x: x + 1, [1, 2], 2) == [2, 3]  # a lambda: nothing is pickled but results
+
+
+def _fork_files() -> set[str]:
+    return {p.name for p in Path(tempfile.gettempdir()).glob("apadana-fork-*.pkl")}
+
+
+def test_fork_map_kills_and_reaps_its_children_when_this_share_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cancellation or time limit raised in this process (here: its own share fails) does not
+    wait for the children's shares: they are killed and reaped, and their files removed."""
+    monkeypatch.setattr(parallel, "cores", lambda: 8)
+    me = os.getpid()
+    before = _fork_files()
+    forked: list[int] = []
+    fork = os.fork
+
+    def recording_fork() -> int:
+        pid = fork()
+        if pid:
+            forked.append(pid)
+        return pid
+
+    monkeypatch.setattr(parallel.os, "fork", recording_fork)
+
+    def slow_elsewhere(x: int) -> int:
+        if os.getpid() != me:
+            time.sleep(60)  # a child still at work
+        elif x == 0:
+            raise KeyboardInterrupt("cancelled")
+        return x
+
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        parallel.fork_map(slow_elsewhere, [0, 1, 2], 3)
+    assert time.perf_counter() - t0 < 10  # the children's 60 s were not awaited
+    assert len(forked) == 2
+    for pid in forked:  # reaped: no zombie left behind
+        with pytest.raises(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)
+    assert _fork_files() <= before
 
 
 def _in_daemonic_worker(n: int) -> tuple[str, list[int], int, int]:
@@ -275,20 +317,40 @@ def test_fork_map_inside_a_celery_prefork_child() -> None:
     with billiard.Pool(1) as pool:
         refused, values, n_pids, worker = pool.apply(_in_daemonic_worker, (6,))
     assert "daemonic processes are not allowed to have children" in refused
-    assert values == [x * x for x in range(6)] and n_pids == min(2, os.cpu_count() or 1) and worker != os.getpid()
+    assert values == [x * x for x in range(6)] and n_pids == min(2, parallel.cores()) and worker != os.getpid()
 
 
-def test_focal_search_on_two_processes_equals_one() -> None:
+def _delivered(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Force two usable cores and record how many results each forked child delivered (the map
+    would otherwise hide a child that never delivers by computing its share here)."""
+    monkeypatch.setattr(parallel, "cores", lambda: 8)
+    counts: list[int] = []
+    collect = parallel._collect
+
+    def spy(child: parallel._Child) -> list[object] | None:
+        got = collect(child)
+        counts.append(-1 if got is None else len(got))
+        return got
+
+    monkeypatch.setattr(parallel, "_collect", spy)
+    return counts
+
+
+def test_focal_search_on_two_processes_equals_one(monkeypatch: pytest.MonkeyPatch) -> None:
     scene = arc_scene(n_frames=6, step_deg=5.0, n_points=300, seed=5)
     table = scene.tracks(0.5, seed=5)
     w, h = scene.size
     one = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=1)
+    delivered = _delivered(monkeypatch)
     two = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=2)
+    assert delivered == [3]  # the child computed half of the six trials
     assert one == two
     assert abs(one.focal_px / scene.params[0] - 1) < 0.25  # the grid (0.6 … 8.5 widths) brackets 800 px
 
 
-def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes() -> None:
+def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """Three overlapping fragments of an arc: after the first, the others from its focal length;
     one or two processes give the same fragments, each accurate (true focal 800 px, started at 860)."""
     scene = arc_scene(n_frames=16, step_deg=4.0, n_points=500, half_width=2.0, seed=9)
@@ -297,7 +359,9 @@ def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes(
     start = scene.params.copy()
     start[0] = 860.0
     one = calibrate_fragments(table, frags, start, GrowOptions(), processes=1, parallel=True)
+    delivered = _delivered(monkeypatch)
     two = calibrate_fragments(table, frags, start, GrowOptions(), processes=2, parallel=True)
+    assert delivered == [1]  # the third fragment came from the child
     for a, b, frames in zip(one, two, frags, strict=True):
         assert a.result is not None and b.result is not None and a.index == b.index
         assert a.registered == b.registered and sorted(a.registered) == frames
@@ -339,3 +403,22 @@ def test_colours_sampled_ahead_equal_the_model_readers() -> None:
     o = table.frame_obs(4)[table.frame_tracks(4) == t][0]
     x, y = np.rint(table.xy[o]).astype(int)
     assert read.points[t + 1].rgb == tuple(int(c) for c in images[4][y, x])
+
+
+def test_background_work_is_awaited_when_the_block_raises() -> None:
+    """The calibration's colour sampling thread (``calibrate.in_background``) is finished, not
+    left running, when the stage fails or is cancelled after starting it."""
+    from worker.pipeline.calibrate import in_background
+
+    done: list[int] = []
+
+    def slow() -> int:
+        time.sleep(0.3)
+        done.append(1)
+        return 1
+
+    with pytest.raises(RuntimeError), in_background(slow) as future:
+        raise RuntimeError("the stage failed")
+    assert done == [1] and future.done()
+    with in_background(slow) as future:
+        assert future.result() == 1

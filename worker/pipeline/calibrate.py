@@ -33,11 +33,11 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -66,6 +66,8 @@ from worker.pipeline.sfm.triangulate import triangulate_tracks
 from worker.pipeline.track import load_frames
 
 Progress = Callable[[float, str], None]
+
+_R = TypeVar("_R")
 
 SEARCH_KEYFRAMES = 6
 """Key-frames of the first fragment reconstructed for each focal length of the search."""
@@ -109,6 +111,18 @@ class Timer:
         finally:
             self.times[name] = round(self.times.get(name, 0.0) + time.perf_counter() - t0, 3)
             self.cpu[name] = round(self.cpu.get(name, 0.0) + cpu_s() - c0, 3)
+
+
+@contextmanager
+def in_background(fn: Callable[..., _R], *args: Any) -> Iterator[Future[_R]]:
+    """``fn(*args)`` on a thread while the block runs; leaving the block waits for it, also when
+    the block raises (a failed or cancelled job must not leave the thread reading frames while
+    the worker process forks for its next job)."""
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="background")
+    try:
+        yield pool.submit(fn, *args)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def error_stats(errors: NDArray[np.float64]) -> dict[str, Any]:
@@ -603,79 +617,79 @@ def calibrate(root: Path, out: Path, cfg: CalibrateConfig, progress: Progress) -
         merged.drop_weak_points(table)
 
     # the points' colours: the key-frames read on a background thread while the adjustments run
-    colour_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colour")
-    colours = colour_pool.submit(observation_colours, table, kf, _colour_reader(frames.paths))
-    colour_pool.shutdown(wait=False)
-    refine = frozenset({"f"})
-    with timer.step("global_ba"):
-        progress(0.65, "global bundle adjustment")
-        triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
-        global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.merged_ftol)
-        long_focal = long_track_focal(table, merged, n_tracked, gauge, cfg, width, height) if matched_only else None
-        if long_focal is not None and long_focal["adopted"]:  # held from here on (principal point, distortion)
-            refine = refine - {"f"}
-    with timer.step("principal_point"):
-        progress(0.72, "principal point")
-        pp = choose_principal_point(table, merged, cfg.refine_principal_point, width, height, refine, gauge)
-        merged, refine = pp.recon, pp.refine
-    with timer.step("distortion"):
-        progress(0.75, "radial distortion")
-        choice = choose_distortion(
-            table,
-            merged,
-            cfg.distortion,
-            width,
-            height,
-            refine,
-            gauge,
-            min_radius_k1=cfg.orthographic_radius,
-            ftol=cfg.global_ftol,
-        )
-        merged = choice.recon
-        refine = choice.refine
-    key_rmse = float(np.sqrt(np.mean(frame_errors(table, merged) ** 2)))
-
-    registrations: list[Registration] = []
-    with timer.step("register"):
-        if matched_only:
-            merged.obs_ok |= table.track < n_tracked
+    with in_background(observation_colours, table, kf, _colour_reader(frames.paths)) as colours:
+        refine = frozenset({"f"})
+        with timer.step("global_ba"):
+            progress(0.65, "global bundle adjustment")
             triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
-        if cfg.register_all_frames:
-            progress(0.8, "registering all frames")
-            others = [f for f in range(n_frames) if not merged.registered[f]]
-            registrations = register_frames(table, merged, others, cfg.ransac_threshold_px)
-    with timer.step("final_ba"):
-        if cfg.register_all_frames and cfg.bundle_all_frames and registrations:
-            progress(0.9, "bundle adjustment over all frames")
-            triangulate_tracks(
-                table, merged, None, cfg.min_triangulation_angle_deg, cfg.final_max_reprojection_error_px
+            global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.merged_ftol)
+            long_focal = long_track_focal(table, merged, n_tracked, gauge, cfg, width, height) if matched_only else None
+            if long_focal is not None and long_focal["adopted"]:  # held from here on (principal point, distortion)
+                refine = refine - {"f"}
+        with timer.step("principal_point"):
+            progress(0.72, "principal point")
+            pp = choose_principal_point(table, merged, cfg.refine_principal_point, width, height, refine, gauge)
+            merged, refine = pp.recon, pp.refine
+        with timer.step("distortion"):
+            progress(0.75, "radial distortion")
+            choice = choose_distortion(
+                table,
+                merged,
+                cfg.distortion,
+                width,
+                height,
+                refine,
+                gauge,
+                min_radius_k1=cfg.orthographic_radius,
+                ftol=cfg.global_ftol,
             )
-            # the frames start from their resection, close to the optimum: every round stops at global_ftol
-            if matched_only:  # key-frames and intrinsics stay as the matched tracks put them
-                global_adjust(table, merged, frozenset(), gauge, cfg, rounds=1, fixed=kf, first_ftol=cfg.global_ftol)
-            else:
-                global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.global_ftol)
-            # frames that failed may now succeed against the denser points
-            retry = [r.frame for r in registrations if not r.ok]
-            if retry:
-                again = {r.frame: r for r in register_frames(table, merged, retry, cfg.ransac_threshold_px)}
-                registrations = [again.get(r.frame, r) for r in registrations]
-        else:
-            reject_outliers(table, merged, cfg.final_max_reprojection_error_px)
-    failed = [r for r in registrations if not r.ok]
-    for r in failed:
-        failures.append(f"frame {r.frame} ({frames.names[r.frame]}) not registered: {r.reason}")
-    registered = int(merged.registered.sum())
-    if registered < cfg.min_registered_fraction * n_frames:
-        raise StageError(
-            f"only {registered} of {n_frames} frames could be calibrated "
-            f"(at least {cfg.min_registered_fraction:.0%} needed); failures: {'; '.join(failures[:5]) or 'none'}"
-        )
+            merged = choice.recon
+            refine = choice.refine
+        key_rmse = float(np.sqrt(np.mean(frame_errors(table, merged) ** 2)))
 
-    with timer.step("write"):
-        progress(0.97, "writing the model")
-        model = to_model(table, merged, frames.names, width, height, kf, obs_rgb=colours.result())
-        write_text(model, out / "calibration")
+        registrations: list[Registration] = []
+        with timer.step("register"):
+            if matched_only:
+                merged.obs_ok |= table.track < n_tracked
+                triangulate_tracks(table, merged, None, cfg.min_triangulation_angle_deg, cfg.max_reprojection_error_px)
+            if cfg.register_all_frames:
+                progress(0.8, "registering all frames")
+                others = [f for f in range(n_frames) if not merged.registered[f]]
+                registrations = register_frames(table, merged, others, cfg.ransac_threshold_px)
+        with timer.step("final_ba"):
+            if cfg.register_all_frames and cfg.bundle_all_frames and registrations:
+                progress(0.9, "bundle adjustment over all frames")
+                triangulate_tracks(
+                    table, merged, None, cfg.min_triangulation_angle_deg, cfg.final_max_reprojection_error_px
+                )
+                # the frames start from their resection, close to the optimum: every round stops at global_ftol
+                if matched_only:  # key-frames and intrinsics stay as the matched tracks put them
+                    global_adjust(
+                        table, merged, frozenset(), gauge, cfg, rounds=1, fixed=kf, first_ftol=cfg.global_ftol
+                    )
+                else:
+                    global_adjust(table, merged, refine, gauge, cfg, rounds=1, first_ftol=cfg.global_ftol)
+                # frames that failed may now succeed against the denser points
+                retry = [r.frame for r in registrations if not r.ok]
+                if retry:
+                    again = {r.frame: r for r in register_frames(table, merged, retry, cfg.ransac_threshold_px)}
+                    registrations = [again.get(r.frame, r) for r in registrations]
+            else:
+                reject_outliers(table, merged, cfg.final_max_reprojection_error_px)
+        failed = [r for r in registrations if not r.ok]
+        for r in failed:
+            failures.append(f"frame {r.frame} ({frames.names[r.frame]}) not registered: {r.reason}")
+        registered = int(merged.registered.sum())
+        if registered < cfg.min_registered_fraction * n_frames:
+            raise StageError(
+                f"only {registered} of {n_frames} frames could be calibrated "
+                f"(at least {cfg.min_registered_fraction:.0%} needed); failures: {'; '.join(failures[:5]) or 'none'}"
+            )
+
+        with timer.step("write"):
+            progress(0.97, "writing the model")
+            model = to_model(table, merged, frames.names, width, height, kf, obs_rgb=colours.result())
+            write_text(model, out / "calibration")
 
     errors = frame_errors(table, merged)
     frag_report = []

@@ -35,7 +35,8 @@ class RefineConfig(StageConfig):
     direction to the camera): grazing views stretch the patch and correlate poorly."""
 
     inward: float = Field(6.0, ge=0.0, le=20.0)
-    """Deepest offset searched into the solid, in voxels (carving errs outward)."""
+    """Deepest offset searched into the solid, in voxels (carving errs outward mostly, but not
+    only: see ``outward``)."""
 
     outward: float = Field(6.0, ge=0.0, le=20.0)
     """Farthest offset searched out of the solid, in voxels. A range deeper than it is wide
