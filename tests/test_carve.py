@@ -61,12 +61,14 @@ def sphere_scene(
     focal: float = 260.0,
     seed: int = 0,
     levels: tuple[int, int] = (0, 256),
+    backdrop: tuple[int, int] | None = None,
 ) -> tuple[list[NDArray[np.uint8]], list[CarveView], list[NDArray[np.bool_]]]:
     """``n`` BGR frames (H, W, 3) uint8 on a ring of cameras at alternating heights, their views
     and the sphere's true masks (H, W) bool; the cells' colours are drawn from ``levels``
-    (low, high) in every channel."""
+    (low, high) in every channel, the backdrop's from ``backdrop`` (``None``: ``levels``)."""
     rng = np.random.default_rng(seed)
     palette = rng.integers(*levels, (97, 3)).astype(np.uint8)
+    back = palette if backdrop is None else rng.integers(*backdrop, (97, 3)).astype(np.uint8)
     w, h = size
     cx, cy = (w - 1) / 2, (h - 1) / 2
     uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -86,7 +88,7 @@ def sphere_scene(
         key = (cell[:, 0] * 73856093 ^ cell[:, 1] * 19349663 ^ cell[:, 2] * 83492791) % 97
         az = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / np.deg2rad(6)).astype(np.int64)
         el = np.floor((np.arcsin(np.clip(d[:, 2], -1, 1)) + np.pi / 2) / np.deg2rad(6)).astype(np.int64)
-        image = np.where(hit[:, None], palette[key], palette[(az * 31 + el * 7 + 5) % 97]).reshape(h, w, 3)
+        image = np.where(hit[:, None], palette[key], back[(az * 31 + el * 7 + 5) % 97]).reshape(h, w, 3)
         images.append(np.ascontiguousarray(image))
         masks.append(hit.reshape(h, w))
         views.append(CarveView(k, f"v{k:02d}.png", R, t, np.array([focal, cx, cy, 0.0, 0.0]), w, h, np.ones(3)))
@@ -133,10 +135,12 @@ def scene() -> tuple[list[NDArray[np.uint8]], list[CarveView], list[NDArray[np.b
 # GL kernels = NumPy reference
 
 
-def test_gl_kernels_match_the_numpy_reference() -> None:
+@pytest.mark.parametrize("saturation", [256, 200])
+def test_gl_kernels_match_the_numpy_reference(saturation: int) -> None:
+    """Without and with clipped channels (the sphere's paint: 200 clips about a third of them)."""
     images, views, _ = sphere_scene(6, size=(100, 75), focal=130.0)  # small: the reference is slow
     grid = grid_for_box((-0.8, -0.7, -0.6), (0.8, 0.7, 0.6), 14)  # not cubic: axes kept apart
-    params = KernelParams(colour_threshold=60.0)  # the mean-colour test takes part
+    params = KernelParams(colour_threshold=60.0, saturation_level=saturation)  # the mean-colour test takes part
     gl = GLCarver(grid, views, images, params)
     ref = NumpyCarver(grid, views, images, params)
     try:
@@ -162,15 +166,18 @@ def test_gl_kernels_match_the_numpy_reference() -> None:
         sl = sl[sl[:, axis] == k].astype(np.int64)
         live = ref.surface_voxels(sl)
         assert len(live) == len(sl)  # a face of the box: all on the surface
-        plane, seen = slice_plane(grid, axis, k), 0
+        plane, seen, clipped = slice_plane(grid, axis, k), 0, 0
         for v in range(len(views)):
             depth = ref.d_inc[v] if ref.swept_side(v, axis, 1, plane) else ref.d_start[v]
-            h, mean, cnt = ref.view_histograms(v, voxel_centres(grid, sl), neighbour_bits(ref.occ, sl), depth)
+            h, mean, cnt, clip = ref.view_histograms(v, voxel_centres(grid, sl), neighbour_bits(ref.occ, sl), depth)
             seen += int((cnt > 0).sum())
+            clipped += int((clip > 0).sum())
             np.testing.assert_array_equal(hist[:, v, -1], cnt.astype(np.float32))
             np.testing.assert_allclose(hist[:, v, :nh], h, atol=2e-6)
-            np.testing.assert_array_equal(hist[:, v, nh:-1], mean)
+            np.testing.assert_array_equal(hist[:, v, nh : nh + 3], mean)
+            np.testing.assert_array_equal(hist[:, v, nh + 3], clip.astype(np.float32))
         assert seen > 0.2 * len(sl)
+        assert (clipped > 0.2 * seen) if saturation <= 255 else clipped == 0
         # whole sweeps to convergence along x: the same voxels carved in every slice of every sweep
         log_gl, log_ref = run_sweeps(gl, 0, 30, True), run_sweeps(ref, 0, 30, True)
         assert log_gl.converged and log_ref.converged
@@ -330,6 +337,42 @@ def test_exposure_gains_undo_a_known_drift(tmp_path: Path, scene: tuple[list, li
         scores[gains] = (iou3(vol["occupancy"].astype(bool), truth), int((truth & (vol["occupancy"] == 0)).sum()))
     assert scores[True][0] > 0.7, scores
     assert scores[False][1] > 2 * scores[True][1], scores
+
+
+def test_clipped_channels_bound_the_mean_colour(tmp_path: Path) -> None:
+    """A bright sphere (170–215 levels) before a darker backdrop, every other pair of frames
+    1.35 × brighter as a camera clips it (at 255) and its known gain 1 / 1.35: a clipped channel's
+    corrected mean falls below the others' and, taken at its value, the mean-colour test eats half
+    the sphere; taken as a lower bound (``saturation_level``) it keeps it."""
+    images, views, _ = sphere_scene(12, levels=(170, 215), backdrop=(60, 110))
+    fac = 1.35
+    bright = [np.minimum(np.round(im * fac), 255).astype(np.uint8) if i % 4 < 2 else im for i, im in enumerate(images)]
+    fixed = [
+        CarveView(v.index, v.name, v.R, v.t, v.params, v.width, v.height, np.full(3, 1 / fac) if i % 4 < 2 else v.gain)
+        for i, v in enumerate(views)
+    ]
+    truth = true_sphere(grid_for_box(*BOX, 32))
+    default = CarveConfig().saturation_level
+    scores = {}
+    for level in (256, default):
+        root = tmp_path / f"job-{level}"
+        sphere_workspace(root, bright, fixed, gains=True)
+        cfg = CarveConfig(
+            box_min=BOX[0],
+            box_max=BOX[1],
+            resolution=32,
+            views=12,
+            silhouette="off",
+            free_fraction=FEW_VIEWS_FRACTION,
+            colour_threshold=10.0,
+            saturation_level=level,
+        )
+        _report, vol = run_carve(root, cfg)
+        occ = vol["occupancy"].astype(bool)
+        scores[level] = (iou3(occ, truth), int((truth & ~occ).sum()))
+    # measured: IoU 0.50 with 2,045 of the 4,224 sphere voxels lost (off); 0.80 with 42 lost (254)
+    assert scores[256][1] > 0.3 * int(truth.sum()), scores
+    assert scores[default][0] > 0.7 and scores[default][1] < 0.1 * scores[256][1], scores
 
 
 def test_silhouette_precarve_on_a_dark_background(tmp_path: Path, scene: tuple[list, list, list]) -> None:

@@ -176,6 +176,7 @@ class GLCarver:
             "ctol": float(self.k["ctol"]),
             "min_views": self.params.min_views,
             "min_pixels": self.params.min_footprint_pixels,
+            "sat": self.params.saturation_level,
         }
         for name, value in values.items():
             _set(prog, name, value)
@@ -340,21 +341,21 @@ class GLCarver:
         return result
 
     def slice_histograms(self, axis: int, k: int, direction: int) -> NDArray[np.float32]:
-        """(N, V, 3·bins + 4) float32 for every voxel of slice ``k`` (slice order, solid or not):
-        the normalised footprint histogram, the mean colour (3) and the pixel count, with the
-        sweep's choice of depth map per view."""
+        """(N, V, 3·bins + 5) float32 for every voxel of slice ``k`` (slice order, solid or not):
+        the normalised footprint histogram, the mean colour (3), the clipped channels (bits) and
+        the pixel count, with the sweep's choice of depth map per view."""
         prog = self.programs["debug_hist"]
         nh = 3 * self.params.bins
         _set(prog, "axis", axis)
         _set(prog, "dir", direction)
         _set(prog, "plane", float(slice_plane(self.grid, axis, k)))
         total = self._slice_range(prog, axis, k)
-        out = self.ctx.buffer(reserve=total * self.V * (nh + 4) * 4)
+        out = self.ctx.buffer(reserve=total * self.V * (nh + 5) * 4)
         self._bind()
         out.bind_to_storage_buffer(6)
         dispatch(prog, total)
         self.ctx.memory_barrier()
-        result = np.frombuffer(out.read(), dtype=np.float32).reshape(total, self.V, nh + 4).copy()
+        result = np.frombuffer(out.read(), dtype=np.float32).reshape(total, self.V, nh + 5).copy()
         out.release()
         return result
 

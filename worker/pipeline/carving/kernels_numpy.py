@@ -26,11 +26,17 @@ Kernels (per view ``v`` with float32 camera row ``cams[v]``, see
   ``b`` gets ``max(0, 1 − |pos − b|)`` with ``pos = clamp(colour · bins − ½, 0, bins − 1)``); the
   concatenated histogram is made zero-mean and unit-norm, so that a dot product is the Pearson
   correlation (OpenCV's ``HISTCMP_CORREL``); the same colours, summed in the same order and
-  divided by the pixel count, give the footprint's mean colour.
+  divided by the pixel count, give the footprint's mean colour. A channel is *clipped* in the
+  view (bit ``ch`` of a 3-bit mask) when some footprint pixel's byte is at least ``sat`` or its
+  colour reached 1 after the gain (``sat`` ≤ 255; 256: never): its mean is then only a lower
+  bound of what an unclipped sensor would have recorded.
 * **decision**: with ``n`` seeing views (at least ``min_footprint_pixels`` pixels each), the voxel
   is kept when ``n < min_views``; else view ``i`` is consistent when it agrees — correlates
-  (``r ≥ corr``) and has mean colours within ``ctol`` in every channel — with at least
-  ``⌈partner · (n − 1)⌉`` others, and the voxel is kept when ``consistent ≥ minfrac · n``.
+  (``r ≥ corr``) and has mean colours within ``ctol`` in every channel, ``d = m_i − m_j ≤ ctol``
+  unless ``j`` is clipped there and ``−d ≤ ctol`` unless ``i`` is (intervals ``[m, ∞)`` for
+  clipped means: censored values, which HDR radiometry leaves out for the same reason, Debevec &
+  Malik, SIGGRAPH 1997) — with at least ``⌈partner · (n − 1)⌉`` others, and the voxel is kept
+  when ``consistent ≥ minfrac · n``.
 """
 
 from __future__ import annotations
@@ -181,17 +187,19 @@ class NumpyCarver:
 
     def view_histograms(
         self, v: int, X: NDArray[np.float32], nb6: NDArray[np.int64], depth: NDArray[np.float32]
-    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64], NDArray[np.int64]]:
         """Normalised footprint histograms (N, 3·bins) float32 of the surface voxels at ``X``
         (N, 3) with neighbour bits ``nb6`` (N,) in view ``v``, with the occlusion test against
-        ``depth`` (H, W), their mean colours (N, 3) float32 (0–1, BGR) and their pixel counts (N,)
-        (0 where the view does not see the voxel)."""
+        ``depth`` (H, W), their mean colours (N, 3) float32 (0–1, BGR), their pixel counts (N,)
+        (0 where the view does not see the voxel) and their clipped channels (N,) int64 (bit
+        ``ch``: some footprint pixel saturated in channel ``ch``)."""
         nb = self.params.bins
         cam = self.cams[v]
         n = len(X)
         hist = np.zeros((n, 3 * nb), dtype=F32)
         mean = np.zeros((n, 3), dtype=F32)
         count = np.zeros(n, dtype=np.int64)
+        clip = np.zeros(n, dtype=np.int64)
         u, w, z, ok = project(cam, X, self.k["near"])
         ok &= faces_open(cam, X, nb6, self.k["halfs"])
         px, py = centre_pixel(u), centre_pixel(w)
@@ -200,7 +208,7 @@ class NumpyCarver:
         ok[ok] &= depth[py[ok], px[ok]] >= zlim[ok]
         idx = np.flatnonzero(ok)
         if len(idx) == 0:
-            return hist, mean, count
+            return hist, mean, count, clip
         u, w, z, zlim = u[idx], w[idx], z[idx], zlim[idx]
         h = self.k["kfoot"] * cam[12] / z
         x0, x1 = pixel_range(u, h, self.W)
@@ -212,6 +220,8 @@ class NumpyCarver:
         sub = hist[idx]
         csum = mean[idx]
         cnt = np.zeros(len(idx), dtype=np.int64)
+        bits = np.zeros(len(idx), dtype=np.int64)
+        sat = self.params.saturation_level
         rows = np.arange(len(idx))
         image = self.images[v]
         for jy in range(MAX_FOOTPRINT):
@@ -227,6 +237,8 @@ class NumpyCarver:
                 for ch in range(3):
                     col = np.minimum(pix[:, ch].astype(F32) * INV255 * gain[ch], F32(1.0))
                     csum[r, ch] += col
+                    if sat <= 255:
+                        bits[r] |= ((pix[:, ch] >= sat) | (col >= F32(1.0))).astype(np.int64) << ch
                     pos = np.clip(col * nbf - F32(0.5), F32(0.0), nbf - F32(1.0))
                     for b in range(nb):
                         sub[r, ch * nb + b] += np.maximum(F32(0.0), F32(1.0) - np.abs(pos - F32(b)))
@@ -234,14 +246,19 @@ class NumpyCarver:
         hist[idx] = normalise(sub)
         mean[idx] = csum / np.maximum(cnt, 1).astype(F32)[:, None]
         count[idx] = cnt
-        return hist, mean, count
+        clip[idx] = bits
+        return hist, mean, count, clip
 
     def decide(
-        self, hist: NDArray[np.float32], mean: NDArray[np.float32], valid: NDArray[np.bool_]
+        self,
+        hist: NDArray[np.float32],
+        mean: NDArray[np.float32],
+        valid: NDArray[np.bool_],
+        clip: NDArray[np.int64] | None = None,
     ) -> NDArray[np.bool_]:
-        """Keep (N,) from the normalised histograms (N, V, 3·bins), the mean colours (N, V, 3)
-        and the seeing views (N, V)."""
-        return decide(hist, mean, valid, self.params, self.k)
+        """Keep (N,) from the normalised histograms (N, V, 3·bins), the mean colours (N, V, 3),
+        the seeing views (N, V) and their clipped channels (N, V) (``None``: none clipped)."""
+        return decide(hist, mean, valid, self.params, self.k, clip)
 
     def test_voxels(self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32) -> NDArray[np.bool_]:
         """Keep (N,) for the surface voxels ``ijk`` of the slice at ``plane`` during a sweep."""
@@ -250,11 +267,12 @@ class NumpyCarver:
         hist = np.zeros((len(ijk), self.V, 3 * self.params.bins), dtype=F32)
         mean = np.zeros((len(ijk), self.V, 3), dtype=F32)
         valid = np.zeros((len(ijk), self.V), dtype=bool)
+        clip = np.zeros((len(ijk), self.V), dtype=np.int64)
         for v in range(self.V):
             depth = self.d_inc[v] if self.swept_side(v, axis, direction, plane) else self.d_start[v]
-            hist[:, v], mean[:, v], count = self.view_histograms(v, X, nb6, depth)
+            hist[:, v], mean[:, v], count, clip[:, v] = self.view_histograms(v, X, nb6, depth)
             valid[:, v] = count >= self.params.min_footprint_pixels
-        return self.decide(hist, mean, valid)
+        return self.decide(hist, mean, valid, clip)
 
     def swept_side(self, v: int, axis: int, direction: int, plane: np.float32) -> bool:
         """Whether camera ``v`` lies on the already-swept side of the slice at ``plane``."""
@@ -338,17 +356,25 @@ def decide(
     valid: NDArray[np.bool_],
     params: KernelParams,
     k: dict[str, np.float32],
+    clip: NDArray[np.int64] | None = None,
 ) -> NDArray[np.bool_]:
     """The keep/carve decision (module docstring) for N voxels: ``hist`` (N, V, B) normalised
     histograms, ``mean`` (N, V, 3) mean footprint colours, ``valid`` (N, V) the views that see
-    each voxel; returns keep (N,) bool."""
+    each voxel, ``clip`` (N, V) int64 their clipped channels (bit ``ch``; ``None``: none);
+    returns keep (N,) bool."""
     n_vox, n_views, nbins = hist.shape
     r = np.zeros((n_vox, n_views, n_views), dtype=F32)
     for b in range(nbins):
         r += hist[:, :, None, b] * hist[:, None, :, b]
-    dmax = np.max(np.abs(mean[:, :, None, :] - mean[:, None, :, :]), axis=3)
+    d = mean[:, :, None, :] - mean[:, None, :, :]  # (N, V, V, 3): m_i − m_j
+    bits = np.zeros((n_vox, n_views), dtype=np.int64) if clip is None else clip
+    clipped = ((bits[:, :, None] >> np.arange(3)) & 1).astype(bool)  # (N, V, 3)
+    # m_i − m_j ≤ ctol unless j's channel is clipped (its value may be higher), and vice versa
+    up = (d <= k["ctol"]) | clipped[:, None, :, :]
+    down = (-d <= k["ctol"]) | clipped[:, :, None, :]
+    colour_ok = np.all(up & down, axis=3)
     pair = valid[:, :, None] & valid[:, None, :] & ~np.eye(n_views, dtype=bool)[None]
-    agree = np.sum(pair & (r >= k["corr"]) & (dmax <= k["ctol"]), axis=2)
+    agree = np.sum(pair & (r >= k["corr"]) & colour_ok, axis=2)
     n = valid.sum(axis=1)
     need = np.ceil(k["partner"] * (n - 1).astype(F32)).astype(np.int64)
     good = np.sum(valid & (agree >= need[:, None]), axis=1)

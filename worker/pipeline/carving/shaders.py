@@ -295,6 +295,7 @@ uniform int axis;
 uniform int dir;
 uniform float plane;
 uniform int min_pixels;
+uniform int sat;
 
 float depth_at(bool inc, uint q) { return uintBitsToFloat(inc ? dinc[q] : dstart[q]); }
 
@@ -304,11 +305,13 @@ bool use_inc(int v) {
     return s < 0.0;
 }
 
-// footprint histogram of the voxel at X in view v (not normalised) and its mean colour (BGR,
-// 0-1); the pixel count, 0 unseen
-int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 mean) {
+// footprint histogram of the voxel at X in view v (not normalised), its mean colour (BGR,
+// 0-1) and its clipped channels (bit ch: a pixel's byte >= sat, or 1 after the gain; sat 256:
+// never); the pixel count, 0 unseen
+int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 mean, out uint clip) {
     for (int b = 0; b < NH; ++b) h[b] = 0.0;
     mean = vec3(0.0);
+    clip = 0u;
     if (!faces_open(v, X, nb6)) return 0;
     vec2 uv; float z;
     if (!project(v, X, uv, z)) return 0;
@@ -326,6 +329,7 @@ int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 
     int cnt = 0;
     float nbf = float(NB);
     precise vec3 csum = vec3(0.0);
+    ivec3 top = ivec3(0);
     vec3 gain = vec3(cam(v, 19), cam(v, 20), cam(v, 21));
     for (int y = y0; y <= y1; y += sy) {
         for (int x = x0; x <= x1; x += sx) {
@@ -333,7 +337,9 @@ int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 
             if (depth_at(inc, q) < zlim) continue;
             uint p = img[q];
             for (int ch = 0; ch < 3; ++ch) {
-                precise float col = min(float((p >> uint(8 * ch)) & 255u) * inv255 * gain[ch], 1.0);
+                int lev = int((p >> uint(8 * ch)) & 255u);
+                top[ch] = max(top[ch], lev);
+                precise float col = min(float(lev) * inv255 * gain[ch], 1.0);
                 precise float cs = csum[ch] + col;
                 csum[ch] = cs;
                 precise float pos = clamp(col * nbf - 0.5, 0.0, nbf - 1.0);
@@ -348,6 +354,14 @@ int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 
     }
     precise vec3 m = csum / float(max(cnt, 1));
     mean = m;
+    // clipped: the footprint's brightest byte (col grows with the byte, so it reaches 1 there first)
+    clip = 0u;
+    if (sat <= 255) {
+        for (int ch = 0; ch < 3; ++ch) {
+            precise float col = min(float(top[ch]) * inv255 * gain[ch], 1.0);
+            if (top[ch] >= sat || col >= 1.0) clip |= 1u << uint(ch);
+        }
+    }
     return cnt;
 }
 
@@ -387,15 +401,18 @@ void main() {
     // the seeing views' normalised histograms and mean colours, packed in view order (n of them)
     float hs[NV * NH];
     vec3 ms[NV];
+    uint cl[NV];
     int n = 0;
     for (int v = 0; v < NV; ++v) {
         float h[NH];
         vec3 m;
-        int cnt = view_histogram(v, X, nb6, use_inc(v), h, m);
+        uint clip;
+        int cnt = view_histogram(v, X, nb6, use_inc(v), h, m, clip);
         if (cnt < min_pixels) continue;
         normalise(h);
         for (int b = 0; b < NH; ++b) hs[n * NH + b] = h[b];
         ms[n] = m;
+        cl[n] = clip;
         n += 1;
     }
     if (n < min_views) return;
@@ -410,12 +427,23 @@ void main() {
     for (int i = 0; i < n; ++i) {
         float hi[NH];
         for (int b = 0; b < NH; ++b) hi[b] = hs[i * NH + b];
+        bvec3 ci = bvec3(uvec3(cl[i]) & uvec3(1u, 2u, 4u));
         for (int j = i + 1; j < n; ++j) {
             precise float r = 0.0;
             for (int b = 0; b < NH; ++b) r = r + hi[b] * hs[j * NH + b];
-            vec3 dm = abs(ms[i] - ms[j]);
-            float dmax = max(max(dm.x, dm.y), dm.z);
-            if (r >= corr && dmax <= ctol) { agree[i] += 1; agree[j] += 1; }
+            if (r < corr) continue;
+            precise vec3 d = ms[i] - ms[j];
+            bool same;
+            if ((cl[i] | cl[j]) == 0u) {
+                vec3 dm = abs(d);
+                same = max(max(dm.x, dm.y), dm.z) <= ctol;
+            } else {  // m_i - m_j <= ctol unless j is clipped there (it may be higher), and vice versa
+                bvec3 cj = bvec3(uvec3(cl[j]) & uvec3(1u, 2u, 4u));
+                bvec3 up = bvec3(uvec3(lessThanEqual(d, vec3(ctol))) | uvec3(cj));
+                bvec3 down = bvec3(uvec3(lessThanEqual(-d, vec3(ctol))) | uvec3(ci));
+                same = all(up) && all(down);
+            }
+            if (same) { agree[i] += 1; agree[j] += 1; }
         }
         if (agree[i] >= need) good += 1;
         if (float(good) >= lim) return;
@@ -476,8 +504,8 @@ void main() {
 """
 
 _DEBUG_HIST = """
-// out[(n * NV + v) * (NH + 4) + b]: normalised histogram, mean colour (3), then the pixel count
-// (solid surface voxels only; zeros elsewhere)
+// out[(n * NV + v) * (NH + 5) + b]: normalised histogram, mean colour (3), clipped channels
+// (bits), then the pixel count (solid surface voxels only; zeros elsewhere)
 void main() {
     ivec3 c;
     if (!invocation_voxel(c)) return;
@@ -488,12 +516,14 @@ void main() {
     for (int v = 0; v < NV; ++v) {
         float h[NH];
         vec3 m = vec3(0.0);
-        int cnt = live ? view_histogram(v, X, nb6, use_inc(v), h, m) : 0;
+        uint clip = 0u;
+        int cnt = live ? view_histogram(v, X, nb6, use_inc(v), h, m, clip) : 0;
         normalise(h);
-        uint o = (n * uint(NV) + uint(v)) * uint(NH + 4);
+        uint o = (n * uint(NV) + uint(v)) * uint(NH + 5);
         for (int b = 0; b < NH; ++b) outv[o + uint(b)] = cnt > 0 ? h[b] : 0.0;
         for (int ch = 0; ch < 3; ++ch) outv[o + uint(NH + ch)] = cnt > 0 ? m[ch] : 0.0;
-        outv[o + uint(NH + 3)] = float(cnt);
+        outv[o + uint(NH + 3)] = cnt > 0 ? float(clip) : 0.0;
+        outv[o + uint(NH + 4)] = float(cnt);
     }
 }
 """

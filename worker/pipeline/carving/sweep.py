@@ -60,6 +60,8 @@ class KernelParams:
     depth_tolerance: float = 1.75
     splat_scale: float = 1.75
     colour_threshold: float = 255.0
+    saturation_level: int = 256
+    """A footprint pixel's channel is clipped when its byte is at least this (≤ 255; 256: off)."""
 
     def float32(self, grid: Grid) -> dict[str, np.float32]:
         """The float32 constants both backends compute with (so that they agree bit for bit):

@@ -100,6 +100,19 @@ class CarveConfig(StageConfig):
     that the voxel's offset from the surface brings on strongly textured objects (fine natural
     textures measure 27–39 levels, the tests' painted sphere 154)."""
 
+    saturation_level: int = Field(254, ge=1, le=256)
+    """A footprint pixel's channel is *clipped* when its byte is at least this (or the exposure
+    gain took it to 1): the footprint's mean in that channel is then only a lower bound of what the
+    scene would give, and the mean-colour test asks only that the other view be no more than
+    ``colour_threshold`` *darker* there (the interval ``[mean, ∞)`` of a censored value; HDR
+    radiometry leaves saturated pixels out for this reason, Debevec & Malik, SIGGRAPH 1997). The
+    camera clips before the exposure gains are undone, so a clipped pixel's corrected value
+    follows the gain, not the scene: on synthetic_stele's sunlit plinth top (red 252 raw on
+    average) the corrected red ranged over 0.96–1.08 × its median between the views, and the
+    carve ate up to 16 voxels into the stone. 254 allows for a level of sensor noise on a clipped pixel. F-score at 2 % there with
+    255 / 254 / 253: 95.7 / 95.8 / 96.2 %, 92.6 % off; 250 keeps a slab of air before the sky
+    at the box's top. 256: off."""
+
     partner_fraction: float = Field(0.5, ge=0.0, le=1.0)
     """A visible view is *consistent* when it agrees with at least this fraction of the other
     visible views (rounded up) …"""
