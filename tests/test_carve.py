@@ -120,6 +120,30 @@ def sphere_workspace(root: Path, images: list[NDArray[np.uint8]], views: list[Ca
         (root / "exposure" / "gains.json").write_text(json.dumps({"reference": 0, "frames": frames}))
 
 
+def gained(views: list[CarveView], gain: NDArray[np.float64]) -> list[CarveView]:
+    """The views with ``gain`` as the known exposure gain of every other pair of frames (i mod 4 < 2)."""
+    return [
+        CarveView(v.index, v.name, v.R, v.t, v.params, v.width, v.height, gain if i % 4 < 2 else v.gain)
+        for i, v in enumerate(views)
+    ]
+
+
+def sphere_config(**overrides: Any) -> CarveConfig:
+    """The stage's options for the sphere scenes: the box, 32³, 12 views, no pre-carve, and the
+    free fraction for few views; ``overrides`` on top."""
+    return CarveConfig.model_validate(
+        {
+            "box_min": BOX[0],
+            "box_max": BOX[1],
+            "resolution": 32,
+            "views": 12,
+            "silhouette": "off",
+            "free_fraction": FEW_VIEWS_FRACTION,
+            **overrides,
+        }
+    )
+
+
 def run_carve(root: Path, cfg: CarveConfig) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
     report = carve.run(root, root / ".staging", cfg, lambda f, m: None)
     with np.load(root / ".staging" / "carve" / "volume.npz") as z:
@@ -260,9 +284,7 @@ def test_carves_the_sphere(tmp_path: Path, scene: tuple[list, list, list]) -> No
     images, views, _ = scene
     root = tmp_path / "job"
     sphere_workspace(root, images, views)
-    cfg = CarveConfig(
-        box_min=BOX[0], box_max=BOX[1], resolution=32, views=12, silhouette="off", free_fraction=FEW_VIEWS_FRACTION
-    )
+    cfg = sphere_config()
     report, vol = run_carve(root, cfg)
     grid = grid_for_box(*BOX, 32)
     occ = vol["occupancy"].astype(bool)
@@ -299,15 +321,7 @@ def test_mean_colour_test_carves_a_low_contrast_scene(tmp_path: Path) -> None:
     truth = true_sphere(grid_for_box(*BOX, 32))
     scores = {}
     for threshold in (255.0, 6.0):
-        cfg = CarveConfig(
-            box_min=BOX[0],
-            box_max=BOX[1],
-            resolution=32,
-            views=12,
-            silhouette="off",
-            free_fraction=FEW_VIEWS_FRACTION,
-            colour_threshold=threshold,
-        )
+        cfg = sphere_config(colour_threshold=threshold)
         _report, vol = run_carve(root, cfg)
         scores[threshold] = iou3(vol["occupancy"].astype(bool), truth)
     assert scores[255.0] < 0.5, scores
@@ -320,16 +334,11 @@ def test_exposure_gains_undo_a_known_drift(tmp_path: Path, scene: tuple[list, li
     images, views, _ = scene
     drift = np.array([0.55, 0.7, 0.85])  # BGR
     dark = [np.round(im * drift).astype(np.uint8) if i % 4 < 2 else im for i, im in enumerate(images)]
-    cfg = CarveConfig(
-        box_min=BOX[0], box_max=BOX[1], resolution=32, views=12, silhouette="off", free_fraction=FEW_VIEWS_FRACTION
-    )
+    cfg = sphere_config()
     truth = true_sphere(grid_for_box(*BOX, 32))
     scores = {}
     for gains in (False, True):
-        fixed = [
-            CarveView(v.index, v.name, v.R, v.t, v.params, v.width, v.height, 1 / drift if i % 4 < 2 else v.gain)
-            for i, v in enumerate(views)
-        ]
+        fixed = gained(views, 1 / drift)
         root = tmp_path / f"job-{gains}"
         sphere_workspace(root, dark, fixed, gains=gains)
         report, vol = run_carve(root, cfg)
@@ -347,26 +356,14 @@ def test_clipped_channels_bound_the_mean_colour(tmp_path: Path) -> None:
     images, views, _ = sphere_scene(12, levels=(170, 215), backdrop=(60, 110))
     fac = 1.35
     bright = [np.minimum(np.round(im * fac), 255).astype(np.uint8) if i % 4 < 2 else im for i, im in enumerate(images)]
-    fixed = [
-        CarveView(v.index, v.name, v.R, v.t, v.params, v.width, v.height, np.full(3, 1 / fac) if i % 4 < 2 else v.gain)
-        for i, v in enumerate(views)
-    ]
+    fixed = gained(views, np.full(3, 1 / fac))
     truth = true_sphere(grid_for_box(*BOX, 32))
     default = CarveConfig().saturation_level
     scores = {}
     for level in (256, default):
         root = tmp_path / f"job-{level}"
         sphere_workspace(root, bright, fixed, gains=True)
-        cfg = CarveConfig(
-            box_min=BOX[0],
-            box_max=BOX[1],
-            resolution=32,
-            views=12,
-            silhouette="off",
-            free_fraction=FEW_VIEWS_FRACTION,
-            colour_threshold=10.0,
-            saturation_level=level,
-        )
+        cfg = sphere_config(colour_threshold=10.0, saturation_level=level)
         _report, vol = run_carve(root, cfg)
         occ = vol["occupancy"].astype(bool)
         scores[level] = (iou3(occ, truth), int((truth & ~occ).sum()))
