@@ -373,10 +373,10 @@ def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes(
         assert rot < 0.2 and centre < 5e-3, (rot, centre)
 
 
-def test_colours_sampled_ahead_equal_the_model_readers() -> None:
-    """``to_model`` with the observations' colours sampled beforehand (``observation_colours``, the
-    stage's background thread) writes the same points, colours and tracks as reading the images;
-    a colour comes from the first listed key-frame that sees the point."""
+def test_point_colours_come_from_the_first_listed_keyframe() -> None:
+    """``observation_colours`` (the stage samples them on a background thread) gives each
+    observation its nearest pixel, and ``to_model`` colours a point from the first listed
+    key-frame that sees it: every point's colour is checked against the images directly."""
     scene = arc_scene(n_frames=6, step_deg=5.0, n_points=300, seed=3)
     table = scene.tracks(0.0)
     recon = Reconstruction.empty(table, scene.params)
@@ -389,20 +389,19 @@ def test_colours_sampled_ahead_equal_the_model_readers() -> None:
     images = {f: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for f in range(6)}
     names = [f"f{i}.png" for i in range(6)]
     kf = [4, 0, 2]
-    read = export.to_model(table, recon, names, w, h, kf, images.__getitem__)
-    ahead = export.to_model(
+    model = export.to_model(
         table, recon, names, w, h, kf, obs_rgb=export.observation_colours(table, kf, images.__getitem__)
     )
-    assert read.points.keys() == ahead.points.keys() and len(read.points) > 250
-    for pid, a in read.points.items():
-        b = ahead.points[pid]
-        assert a.rgb == b.rgb and a.error == pytest.approx(b.error, abs=1e-15)
-        np.testing.assert_array_equal(a.track, b.track)
-        np.testing.assert_array_equal(a.xyz, b.xyz)
-    t = 7  # seen by frame 4 (first in kf): its colour is frame 4's pixel at its observation there
-    o = table.frame_obs(4)[table.frame_tracks(4) == t][0]
-    x, y = np.rint(table.xy[o]).astype(int)
-    assert read.points[t + 1].rgb == tuple(int(c) for c in images[4][y, x])
+    assert len(model.points) > 250
+    for pid, point in model.points.items():
+        t = pid - 1
+        frame = next((f for f in kf if t in set(table.frame_tracks(f).tolist())), None)
+        if frame is None:  # no listed key-frame sees it
+            assert point.rgb == (0, 0, 0)
+            continue
+        o = table.frame_obs(frame)[table.frame_tracks(frame) == t][0]
+        x, y = np.clip(np.rint(table.xy[o]).astype(int), 0, [w - 1, h - 1])
+        assert point.rgb == tuple(int(c) for c in images[frame][y, x]), (pid, frame)
 
 
 def test_background_work_is_awaited_when_the_block_raises() -> None:

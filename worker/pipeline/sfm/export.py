@@ -83,12 +83,11 @@ def to_model(
     width: int,
     height: int,
     colour_frames: Sequence[int] = (),
-    colour: ColourFn | None = None,
     obs_rgb: NDArray[np.uint8] | None = None,
 ) -> Model:
-    """The model of ``recon`` (see the module docstring). A point's colour is sampled (nearest
-    pixel) in the first of ``colour_frames`` that observes it, when ``colour`` is given, or taken
-    from ``obs_rgb``, (M, 3) uint8 :func:`observation_colours` of those frames."""
+    """The model of ``recon`` (see the module docstring). A point's colour is that of its
+    observation in the first of ``colour_frames`` that observes it, from ``obs_rgb``, (M, 3) uint8
+    :func:`observation_colours` of those frames (black without it)."""
     camera = CameraModel(camera_id=1, width=width, height=height, params=recon.params.copy())
     active = active_observations(table, recon)
     kp_index = np.full(table.n_obs, -1, np.int64)
@@ -111,20 +110,11 @@ def to_model(
     err[obs] = recon.errors(table, obs)
     tracks = table.track[obs]
     rgb = np.zeros((table.n_tracks, 3), np.int64)
-    if colour is not None or obs_rgb is not None:
+    if obs_rgb is not None:
         done = np.zeros(table.n_tracks, bool)
         for f in colour_frames:
             sel = obs[(table.frame[obs] == f) & ~done[tracks]]
-            if len(sel) == 0:
-                continue
-            if obs_rgb is not None:
-                rgb[table.track[sel]] = obs_rgb[sel]
-            else:
-                assert colour is not None
-                img = colour(int(f))
-                x = np.clip(np.rint(table.xy[sel, 0]).astype(int), 0, img.shape[1] - 1)
-                y = np.clip(np.rint(table.xy[sel, 1]).astype(int), 0, img.shape[0] - 1)
-                rgb[table.track[sel]] = img[y, x]
+            rgb[table.track[sel]] = obs_rgb[sel]
             done[table.track[sel]] = True
     points = track_points(table, recon, active, kp_index, np.arange(table.n_frames, dtype=np.int64) + 1, err, rgb)
     return Model(cameras={1: camera}, images=images, points=points)

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.sfm.matching import SiftCache, _map, mutual_matches, sift_tracks
+from worker.pipeline.sfm.matching import SiftCache, mutual_matches, sift_tracks, thread_map
 from worker.pipeline.sfm.tracks import TrackTable
 from worker.pipeline.track import fit_fundamental
 
@@ -178,12 +178,12 @@ def close_loop(
     def describe(f: int) -> NDArray[np.float32]:
         return _describe(grays[f], table.xy[table.frame_obs(f)], opts.descriptor_size_px, cv2.SIFT.create())
 
-    described = dict(zip(need, _map(describe, need), strict=True))
+    described = dict(zip(need, thread_map(describe, need), strict=True))
 
     def match(ab: tuple[int, int]) -> _Matched:
         return match_frames(table, image, ab[0], ab[1], opts, cv2.SIFT.create(), dict(described))
 
-    for (a, b), (ta, tb, qb, qa) in zip(todo, _map(match, todo), strict=True):
+    for (a, b), (ta, tb, qb, qa) in zip(todo, thread_map(match, todo), strict=True):
         if len(ta) == 0:
             continue
         out.links.append((int(a), int(b), len(ta)))

@@ -54,7 +54,7 @@ _T = TypeVar("_T")
 _R = TypeVar("_R")
 
 
-def _map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
+def thread_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
     """``[fn(x) for x in items]``, on ``threads`` (default :data:`THREADS`) worker threads when
     there is more than one item."""
     threads = THREADS if threads is None else threads
@@ -163,7 +163,7 @@ class SiftCache:
     def __init__(self, image: ImageFn, contrast_threshold: float = CONTRAST_THRESHOLD, equalise: bool = True):
         self.image = image
         self.contrast_threshold = contrast_threshold
-        self.clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8)) if equalise else None
+        self.equalise = equalise
         self._store: dict[tuple[int, int], Features] = {}
         self._gray: dict[int, NDArray[np.uint8]] = {}
 
@@ -172,16 +172,20 @@ class SiftCache:
         """Detections run so far."""
         return len(self._store)
 
-    def _equalised(self, frame: int) -> NDArray[np.uint8]:
-        """(H, W) uint8 grey image of ``frame``, equalised (read once; not thread-safe: the CLAHE
-        object keeps buffers)."""
+    def _read(self, frame: int) -> NDArray[np.uint8]:
+        """(H, W) uint8 grey image of ``frame``, equalised by CLAHE when ``equalise`` (a CLAHE
+        object per call, which keeps buffers: safe on a worker thread); the cached one if read."""
         gray = self._gray.get(frame)
         if gray is None:
             gray = self.image(frame)
-            if self.clahe is not None:
-                gray = np.asarray(self.clahe.apply(gray), np.uint8)
-            self._gray[frame] = gray
+            if self.equalise:
+                clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8))
+                gray = np.asarray(clahe.apply(gray), np.uint8)
         return gray
+
+    def _equalised(self, frame: int) -> NDArray[np.uint8]:
+        """:meth:`_read`, kept for the next caller."""
+        return self._gray.setdefault(frame, self._read(frame))
 
     def _detect(self, gray: NDArray[np.uint8], max_features: int) -> Features:
         """One detection (a SIFT object of its own: safe on a worker thread)."""
@@ -196,23 +200,17 @@ class SiftCache:
             self._store[key] = self._detect(self._equalised(key[0]), key[1])
         return self._store[key]
 
-    def _task(self, f: int, n: int) -> tuple[NDArray[np.uint8], Features]:
-        """Read, equalise (a CLAHE object of its own: the same image as the shared one's) and detect
-        frame ``f`` with budget ``n``: safe on a worker thread."""
-        gray = self._gray.get(f)
-        if gray is None:
-            gray = self.image(f)
-            if self.clahe is not None:
-                clahe = cv2.createCLAHE(clipLimit=CLAHE_CLIP, tileGridSize=(8, 8))
-                gray = np.asarray(clahe.apply(gray), np.uint8)
-        return gray, self._detect(gray, n)
-
     def prefetch(self, frames: Sequence[int], max_features: int, threads: int | None = None) -> None:
         """Detect the features of ``frames`` not computed yet, on ``threads`` (default
         :data:`THREADS`) worker threads (each frame read and equalised on its task's thread too)."""
         n = int(max_features)
         todo = [f for f in dict.fromkeys(int(f) for f in frames) if (f, n) not in self._store]
-        for f, (gray, feat) in zip(todo, _map(lambda f: self._task(f, n), todo, threads), strict=True):
+
+        def task(f: int) -> tuple[NDArray[np.uint8], Features]:
+            gray = self._read(f)
+            return gray, self._detect(gray, n)
+
+        for f, (gray, feat) in zip(todo, thread_map(task, todo, threads), strict=True):
             self._gray.setdefault(f, gray)
             self._store[(f, n)] = feat
 
@@ -248,7 +246,7 @@ def _match_rows(
     all verified (a row stops at its first failure)."""
     if not stop_at_failure:
         pairs = list(dict.fromkeys(ij for _, ij in rows))
-        return dict(zip(pairs, _map(match, pairs), strict=True))
+        return dict(zip(pairs, thread_map(match, pairs), strict=True))
     by_row: dict[int, list[tuple[int, int]]] = {}
     for key, ij in rows:
         if ij not in by_row.setdefault(key, []):
@@ -258,7 +256,7 @@ def _match_rows(
     for k in range(max((len(v) for v in by_row.values()), default=0)):
         todo = [(key, by_row[key][k]) for key in by_row if key in alive and len(by_row[key]) > k]
         todo = [(key, ij) for key, ij in todo if ij not in out]
-        for (key, ij), result in zip(todo, _map(match, [ij for _, ij in todo]), strict=True):
+        for (key, ij), result in zip(todo, thread_map(match, [ij for _, ij in todo]), strict=True):
             out[ij] = result
             if result[0] is None:
                 alive.discard(key)
