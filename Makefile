@@ -59,7 +59,7 @@ test: setup lint typecheck pytest
 bench: setup
 	mkdir -p bench
 	$(BIN)/python -m worker.bench --out bench/track.json
-	$(BIN)/python -m worker.bench_calibrate --out bench/calibrate.json
+	$(BIN)/python -m worker.bench_calibrate --pycolmap --out bench/calibrate.json
 	$(BIN)/python -m worker.bench_carve --out bench/carve.json
 	$(BIN)/python -m worker.bench_mesh --out bench/mesh.json
 	$(BIN)/python -m worker.bench_pipeline --out bench/pipeline.json
