@@ -203,6 +203,39 @@ def test_no_relative_pose_without_parallax_or_overlap() -> None:
 # triangulation
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_best_pair_bound_finds_the_exhaustive_best(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``twoview.best_pair``'s branch and bound (pairs by decreasing shared tracks, stop below the
+    best score) picks the pair that scoring every candidate picks, with fewer relative poses: views
+    1.5°–3° apart (scores discounted by parallax) with random gaps in the visibility and noise."""
+    import worker.pipeline.sfm.twoview as twoview
+
+    scene = arc_scene(n_frames=8, step_deg=1.5, n_points=600, seed=seed)
+    rng = np.random.default_rng(seed)
+    seen = scene.visibility() & (rng.random((8, 600)) < rng.uniform(0.5, 1.0, (8, 1)))
+    table = scene.tracks(noise_px=0.5, seen=seen, seed=seed)
+    frames = list(range(8))
+    every = [
+        rel
+        for i, a in enumerate(frames)
+        for b in frames[i + 1 : i + 5]
+        if table.n_shared(a, b) >= 20 and (rel := relative_pose(table, scene.params, a, b, 2.0)) is not None
+    ]
+    expected = max(every, key=lambda r: r.score)  # the first of the highest, in the candidates' order
+    calls: list[tuple[int, int]] = []
+
+    def counted(t: TrackTable, params: NDArray[np.float64], a: int, b: int, px: float) -> twoview.RelativePose | None:
+        calls.append((a, b))
+        return relative_pose(t, params, a, b, px)
+
+    monkeypatch.setattr(twoview, "relative_pose", counted)
+    got = twoview.best_pair(table, scene.params, frames, 2.0)
+    assert got is not None and (got.a, got.b) == (expected.a, expected.b)
+    assert got.score == pytest.approx(expected.score)
+    assert len({r.score for r in every}) > 3 and min(r.median_angle_deg for r in every) < 4.0  # discounted ones
+    assert len(calls) < len(every)
+
+
 def test_dlt_points_exact_and_ray_spread() -> None:
     scene = arc_scene(n_frames=4, step_deg=8.0, n_points=50, seed=2)
     table = scene.tracks()
@@ -534,11 +567,15 @@ def test_matcher_equals_opencv_brute_force() -> None:
         assert n_fwd == int((expected >= 0).sum())
     block = matching._ROW_BLOCK
     try:
-        matching._ROW_BLOCK = 64
+        matching._ROW_BLOCK = 64  # the mutual matches in row blocks too
         assert np.array_equal(matching.ratio_test(a, b, 0.8), ratio_matches(a, b, 0.8))
+        for x, y in ((a, b), (b, a), (a[:130], b)):
+            pairs, _ = matching.mutual_matches(x, y, 0.8)
+            assert np.array_equal(pairs, mutual(ratio_matches(x, y, 0.8), ratio_matches(y, x, 0.8)))
     finally:
         matching._ROW_BLOCK = block
     assert np.all(matching.ratio_test(a, b[:1], 0.8) == -1)
+    assert len(matching.mutual_matches(a[:1], b, 0.8)[0]) == 0
 
 
 def test_sift_cache_detects_once_per_frame_and_budget() -> None:

@@ -78,16 +78,27 @@ def best_pair(
     min_shared: int = 20,
 ) -> RelativePose | None:
     """The pair of ``frames`` (at most ``max_gap`` apart in their order) with the highest
-    :attr:`RelativePose.score`, or ``None`` when no pair has a usable relative pose."""
-    best: RelativePose | None = None
+    :attr:`RelativePose.score` (the first in that order among equals), or ``None`` when no pair
+    has a usable relative pose.
+
+    Branch and bound: a pair's score is at most its shared tracks (its inliers are among them), so
+    the pairs are tried by decreasing shared tracks and the search stops at the first whose shared
+    tracks are below the best score so far; the same pair as trying them all (templeRing: 1–3
+    relative poses of 14–34 candidate pairs)."""
+    candidates: list[tuple[int, int, int, int]] = []  # (−shared, order, a, b)
     for i, a in enumerate(frames):
         for b in frames[i + 1 : i + 1 + max_gap]:
-            if table.n_shared(a, b) < min_shared:
-                continue
-            rel = relative_pose(table, params, a, b, threshold_px)
-            if rel is not None and (best is None or rel.score > best.score):
-                best = rel
-    return best
+            shared = table.n_shared(a, b)
+            if shared >= min_shared:
+                candidates.append((-shared, len(candidates), a, b))
+    best: tuple[RelativePose, int] | None = None
+    for neg_shared, order, a, b in sorted(candidates):
+        if best is not None and -neg_shared < best[0].score:
+            break
+        rel = relative_pose(table, params, a, b, threshold_px)
+        if rel is not None and (best is None or (rel.score, -order) > (best[0].score, -best[1])):
+            best = (rel, order)
+    return None if best is None else best[0]
 
 
 def start_from_pair(
