@@ -8,6 +8,7 @@ matched by name) and the synthetic_stele COLMAP model and par file.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -286,6 +287,11 @@ def test_model_io_errors(tmp_path: Path) -> None:
         write_text(
             Model({1: cam}, {1: ImagePose(1, "a.png", 1, np.eye(3), np.zeros(3), [[1, 2]], [5])}), tmp_path / "x"
         )
+    seen = ImagePose(1, "a.png", 1, np.eye(3), np.zeros(3), [[1, 2], [3, 4]], [7, -1])
+    for track, element in (([[1, 0], [2, 0]], "(2, 0)"), ([[1, 0], [1, 2]], "(1, 2)"), ([[1, -1]], "(1, -1)")):
+        with pytest.raises(ValueError, match=re.escape(f"point 7: track element {element} refers to no keypoint")):
+            write_text(Model({1: cam}, {1: seen}, {7: Point3D(7, np.zeros(3), track=track)}), tmp_path / "x")
+    write_text(Model({1: cam}, {1: seen}, {7: Point3D(7, np.zeros(3), track=[[1, 0]])}), tmp_path / "x")
     with pytest.raises(ValueError, match="shape"):
         CameraModel(1, 640, 480, [500.0, 320.0, 240.0])
     (tmp_path / "bin").mkdir()

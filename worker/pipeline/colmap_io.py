@@ -293,11 +293,8 @@ def write_text(model: Model, folder: Path) -> None:
     for iid, im in sorted(model.images.items()):
         pose = (*quaternion_from_rotation(im.R), *im.t)
         ims.append(f"{iid} {' '.join(map(_num, pose))} {im.camera_id} {im.name}")
-        ims.append(
-            " ".join(
-                f"{_num(x + s)} {_num(y + s)} {int(pid)}" for (x, y), pid in zip(im.xy, im.point3d_ids, strict=True)
-            )
-        )
+        xy = (np.asarray(im.xy, np.float64) + s).tolist()  # Python floats: repr is _num
+        ims.append(" ".join(f"{x!r} {y!r} {pid}" for (x, y), pid in zip(xy, im.point3d_ids.tolist(), strict=True)))
     lengths = [len(p.track) for p in model.points.values()]
     pts = [
         "# 3D point list with one line of data per point:",
@@ -305,7 +302,7 @@ def write_text(model: Model, folder: Path) -> None:
         f"# Number of points: {len(model.points)}, mean track length: {np.mean(lengths) if lengths else 0:g}",
     ]
     for pid, p in sorted(model.points.items()):
-        track = " ".join(f"{int(i)} {int(k)}" for i, k in p.track)
+        track = " ".join(map(str, p.track.ravel().tolist()))
         pts.append(f"{pid} {' '.join(map(_num, p.xyz))} {' '.join(map(str, p.rgb))} {_num(p.error)} {track}".rstrip())
     for stale in _STALE_FILES:
         (folder / stale).unlink(missing_ok=True)
@@ -315,19 +312,32 @@ def write_text(model: Model, folder: Path) -> None:
 
 def _check(model: Model) -> None:
     """``ValueError`` unless the model's cross references hold (see :func:`write_text`)."""
+    point_ids = np.fromiter(model.points.keys(), np.int64, len(model.points))
     for iid, im in model.images.items():
         if im.camera_id not in model.cameras:
             raise ValueError(f"image {iid} ({im.name}) refers to camera {im.camera_id}, which is not in the model")
         if not im.name or any(c.isspace() for c in im.name):
             raise ValueError(f"image {iid}: name {im.name!r} is empty or contains whitespace (COLMAP cannot read it)")
-        missing = {int(p) for p in im.point3d_ids if p >= 0} - model.points.keys()
-        if missing:
-            raise ValueError(f"image {iid} ({im.name}) observes 3D points not in the model: {sorted(missing)[:5]}")
-    for pid, p in model.points.items():
-        for iid, k in p.track:
-            observer = model.images.get(int(iid))
-            if observer is None or not 0 <= k < len(observer.xy):
-                raise ValueError(f"point {pid}: track element ({iid}, {k}) refers to no keypoint of the model")
+        observed = im.point3d_ids[im.point3d_ids >= 0]
+        missing = observed[~np.isin(observed, point_ids)]
+        if len(missing):
+            raise ValueError(
+                f"image {iid} ({im.name}) observes 3D points not in the model: {sorted(set(missing.tolist()))[:5]}"
+            )
+    if not model.points:
+        return
+    tracks = [p.track for p in model.points.values()]
+    elements = np.concatenate(tracks)  # (sum L, 2) rows (image id, keypoint index)
+    owner = np.repeat(point_ids, [len(t) for t in tracks])
+    ids = np.array(sorted(model.images), np.int64)
+    keypoints = np.array([len(model.images[int(i)].xy) for i in ids], np.int64)
+    slot = np.searchsorted(ids, elements[:, 0]).clip(0, max(len(ids) - 1, 0))
+    known = (ids[slot] == elements[:, 0]) if len(ids) else np.zeros(len(elements), bool)
+    bad = ~known | (elements[:, 1] < 0) | (elements[:, 1] >= np.where(known, keypoints[slot], 0))
+    if bad.any():
+        first = int(np.argmax(bad))
+        iid, k = elements[first]
+        raise ValueError(f"point {owner[first]}: track element ({iid}, {k}) refers to no keypoint of the model")
 
 
 def _data_lines(path: Path) -> Iterator[tuple[int, str]]:
