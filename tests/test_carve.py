@@ -6,6 +6,7 @@ against its object masks."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -159,12 +160,15 @@ def scene() -> tuple[list[NDArray[np.uint8]], list[CarveView], list[NDArray[np.b
 # GL kernels = NumPy reference
 
 
-@pytest.mark.parametrize("saturation", [256, 200])
-def test_gl_kernels_match_the_numpy_reference(saturation: int) -> None:
-    """Without and with clipped channels (the sphere's paint: 200 clips about a third of them)."""
+@pytest.mark.parametrize(("saturation", "knee"), [(256, 0.0), (200, 0.0), (200, 255.0)])
+def test_gl_kernels_match_the_numpy_reference(saturation: int, knee: float) -> None:
+    """Without and with clipped channels (the sphere's paint: 200 clips about a third of them),
+    with a fixed mean-colour threshold and with one that follows the brightness (``knee``)."""
     images, views, _ = sphere_scene(6, size=(100, 75), focal=130.0)  # small: the reference is slow
     grid = grid_for_box((-0.8, -0.7, -0.6), (0.8, 0.7, 0.6), 14)  # not cubic: axes kept apart
-    params = KernelParams(colour_threshold=60.0, saturation_level=saturation)  # the mean-colour test takes part
+    params = KernelParams(  # the mean-colour test takes part
+        colour_threshold=60.0, colour_knee=knee, colour_floor=4.0, saturation_level=saturation
+    )
     gl = GLCarver(grid, views, images, params)
     ref = NumpyCarver(grid, views, images, params)
     try:
@@ -211,6 +215,13 @@ def test_gl_kernels_match_the_numpy_reference(saturation: int) -> None:
         np.testing.assert_array_equal(gl.occupancy(), ref.occupancy())
     finally:
         gl.release()
+    if knee > 0:  # the brightness-scaled threshold took part: a fixed one carves otherwise
+        fixed = GLCarver(grid, views, images, replace(params, colour_knee=0.0))
+        try:
+            run_sweeps(fixed, 0, 30, True)
+            assert (fixed.occupancy() != ref.occupancy()).sum() > 0.01 * grid.count
+        finally:
+            fixed.release()
 
 
 def test_silhouette_precarve_matches_the_reference(scene: tuple[list, list, list]) -> None:
@@ -326,6 +337,29 @@ def test_mean_colour_test_carves_a_low_contrast_scene(tmp_path: Path) -> None:
         scores[threshold] = iou3(vol["occupancy"].astype(bool), truth)
     assert scores[255.0] < 0.5, scores
     assert scores[6.0] > 0.7, scores
+
+
+def test_threshold_follows_the_brightness_of_a_shadowed_scene(tmp_path: Path) -> None:
+    """The painted sphere and backdrop (80–200 levels) in the light of a cast shadow (0.3 ×, plus
+    sensor noise σ = 2 levels): the colours now differ by 36 levels at most, so an absolute
+    mean-colour threshold of 12 levels cannot tell the views of an air voxel apart and the air
+    stays; scaled with the footprints' brightness (``colour_threshold_knee``) it carves it."""
+    images, views, _ = sphere_scene(12, levels=(80, 200))
+    rng = np.random.default_rng(1)
+    shadow = [np.clip(np.round(0.3 * im + rng.normal(0.0, 2.0, im.shape)), 0, 255).astype(np.uint8) for im in images]
+    root = tmp_path / "job"
+    sphere_workspace(root, shadow, views)
+    truth = true_sphere(grid_for_box(*BOX, 32))
+    knee = 150.0  # above the shadowed paint's brightest cells (0.3 × 200 levels)
+    scores = {}
+    for k in (0.0, knee):
+        report, vol = run_carve(root, sphere_config(colour_threshold=12.0, colour_threshold_knee=k))
+        assert report["colour_threshold_knee"] == k
+        occ = vol["occupancy"].astype(bool)
+        scores[k] = (iou3(occ, truth), int((truth & ~occ).sum()))
+    # measured: IoU 0.20 with no sphere voxel lost (off); 0.84, 119 of 4,224 lost (knee 150, floor 6)
+    assert scores[0.0][0] < 0.4, scores
+    assert scores[knee][0] > 0.7 and scores[knee][1] < 0.1 * int(truth.sum()), scores
 
 
 def test_exposure_gains_undo_a_known_drift(tmp_path: Path, scene: tuple[list, list, list]) -> None:

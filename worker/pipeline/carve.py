@@ -103,6 +103,8 @@ def kernel_params(cfg: CarveConfig, hull: bool = True, threshold: float = 255.0)
         depth_tolerance=cfg.depth_tolerance,
         splat_scale=cfg.splat_scale,
         colour_threshold=threshold,
+        colour_knee=cfg.colour_threshold_knee,
+        colour_floor=cfg.colour_threshold_floor,
         saturation_level=cfg.saturation_level,
     )
 
@@ -393,6 +395,8 @@ def run(root: Path, out: Path, cfg: CarveConfig, progress: Callable[[float, str]
         "view_indices": [v.index for v in views],
         "exposure_gains": have_gains,
         "colour_threshold": params.colour_threshold,
+        "colour_threshold_knee": params.colour_knee,
+        "colour_threshold_floor": params.colour_floor,
         "saturation_level": params.saturation_level,
         "partner_fraction": params.partner_fraction,
         "min_consistent_fraction": params.min_consistent_fraction,

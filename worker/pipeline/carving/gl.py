@@ -174,6 +174,8 @@ class GLCarver:
             "partner": float(self.k["partner"]),
             "minfrac": float(self.k["minfrac"]),
             "ctol": float(self.k["ctol"]),
+            "cfloor": float(self.k["cfloor"]),
+            "cslope": float(self.k["cslope"]),
             "min_views": self.params.min_views,
             "min_pixels": self.params.min_footprint_pixels,
             "sat": self.params.saturation_level,

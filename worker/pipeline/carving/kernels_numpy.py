@@ -32,11 +32,17 @@ Kernels (per view ``v`` with float32 camera row ``cams[v]``, see
   bound of what an unclipped sensor would have recorded.
 * **decision**: with ``n`` seeing views (at least ``min_footprint_pixels`` pixels each), the voxel
   is kept when ``n < min_views``; else view ``i`` is consistent when it agrees — correlates
-  (``r ≥ corr``) and has mean colours within ``ctol`` in every channel, ``d = m_i − m_j ≤ ctol``
-  unless ``j`` is clipped there and ``−d ≤ ctol`` unless ``i`` is (intervals ``[m, ∞)`` for
+  (``r ≥ corr``) and has mean colours within ``tol`` in every channel, ``d = m_i − m_j ≤ tol``
+  unless ``j`` is clipped there and ``−d ≤ tol`` unless ``i`` is (intervals ``[m, ∞)`` for
   clipped means: censored values, which HDR radiometry leaves out for the same reason, Debevec &
   Malik, SIGGRAPH 1997) — with at least ``⌈partner · (n − 1)⌉`` others, and the voxel is kept
-  when ``consistent ≥ minfrac · n``.
+  when ``consistent ≥ minfrac · n``. The threshold, the same in the three channels, follows the
+  pair's brightness ``l`` (the largest channel of the brighter mean, ``max_ch max(m_i, m_j)``):
+  ``tol = min(ctol, cfloor + cslope · l)`` (``ctol`` at every level with the scaling off:
+  ``cfloor = ctol``, ``cslope = 0``), as texture contrast, in bytes, scales with the light a
+  surface gets (a cast shadow's texture is about half as strong as the sunlit one's in bytes);
+  the largest channel, so that a channel dark by the surface's hue (the blue of a yellow stone)
+  keeps the threshold of its light.
 """
 
 from __future__ import annotations
@@ -350,6 +356,13 @@ def normalise(hist: NDArray[np.float32]) -> NDArray[np.float32]:
     return out
 
 
+def colour_tolerance(level: NDArray[np.float32], k: dict[str, np.float32]) -> NDArray[np.float32]:
+    """The mean-colour threshold (0–1 scale, same shape) at the footprint pairs' brightness
+    ``level`` (any shape, float32, 0–1): ``min(ctol, cfloor + cslope · level)`` (module
+    docstring)."""
+    return np.minimum(k["ctol"], k["cfloor"] + k["cslope"] * level)
+
+
 def decide(
     hist: NDArray[np.float32],
     mean: NDArray[np.float32],
@@ -369,9 +382,11 @@ def decide(
     d = mean[:, :, None, :] - mean[:, None, :, :]  # (N, V, V, 3): m_i − m_j
     bits = np.zeros((n_vox, n_views), dtype=np.int64) if clip is None else clip
     clipped = ((bits[:, :, None] >> np.arange(3)) & 1).astype(bool)  # (N, V, 3)
-    # m_i − m_j ≤ ctol unless j's channel is clipped (its value may be higher), and vice versa
-    up = (d <= k["ctol"]) | clipped[:, None, :, :]
-    down = (-d <= k["ctol"]) | clipped[:, :, None, :]
+    level = np.max(np.maximum(mean[:, :, None, :], mean[:, None, :, :]), axis=3)  # (N, V, V)
+    tol = colour_tolerance(level, k)[..., None]
+    # m_i − m_j ≤ tol unless j's channel is clipped (its value may be higher), and vice versa
+    up = (d <= tol) | clipped[:, None, :, :]
+    down = (-d <= tol) | clipped[:, :, None, :]
     colour_ok = np.all(up & down, axis=3)
     pair = valid[:, :, None] & valid[:, None, :] & ~np.eye(n_views, dtype=bool)[None]
     agree = np.sum(pair & (r >= k["corr"]) & colour_ok, axis=2)

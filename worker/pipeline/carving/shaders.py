@@ -388,6 +388,8 @@ uniform float corr;
 uniform float partner;
 uniform float minfrac;
 uniform float ctol;
+uniform float cfloor;
+uniform float cslope;
 uniform int min_views;
 uniform int slot;
 
@@ -433,14 +435,17 @@ void main() {
             for (int b = 0; b < NH; ++b) r = r + hi[b] * hs[j * NH + b];
             if (r < corr) continue;
             precise vec3 d = ms[i] - ms[j];
+            // the threshold at the pair's brightness (ctol everywhere when the scaling is off)
+            vec3 mx = max(ms[i], ms[j]);
+            precise float lvl = cfloor + cslope * max(max(mx.x, mx.y), mx.z);
+            vec3 tol = vec3(min(ctol, lvl));
             bool same;
             if ((cl[i] | cl[j]) == 0u) {
-                vec3 dm = abs(d);
-                same = max(max(dm.x, dm.y), dm.z) <= ctol;
-            } else {  // m_i - m_j <= ctol unless j is clipped there (it may be higher), and vice versa
+                same = all(lessThanEqual(abs(d), tol));
+            } else {  // m_i - m_j <= tol unless j is clipped there (it may be higher), and vice versa
                 bvec3 cj = bvec3(uvec3(cl[j]) & uvec3(1u, 2u, 4u));
-                bvec3 up = bvec3(uvec3(lessThanEqual(d, vec3(ctol))) | uvec3(cj));
-                bvec3 down = bvec3(uvec3(lessThanEqual(-d, vec3(ctol))) | uvec3(ci));
+                bvec3 up = bvec3(uvec3(lessThanEqual(d, tol)) | uvec3(cj));
+                bvec3 down = bvec3(uvec3(lessThanEqual(-d, tol)) | uvec3(ci));
                 same = all(up) && all(down);
             }
             if (same) { agree[i] += 1; agree[j] += 1; }

@@ -60,14 +60,35 @@ class KernelParams:
     depth_tolerance: float = 1.75
     splat_scale: float = 1.75
     colour_threshold: float = 255.0
+    colour_knee: float = 0.0
+    """Below this brightness (0–255: the largest channel of the brighter of a pair's footprint
+    means) the mean-colour threshold falls linearly with it to ``colour_floor`` at 0 (0: off,
+    the same threshold at every brightness)."""
+    colour_floor: float = 0.0
+    """The threshold at level 0 (0–255 levels)."""
     saturation_level: int = 256
     """A footprint pixel's channel is clipped when its byte is at least this (≤ 255; 256: off)."""
+
+    def float32_colour(self) -> dict[str, np.float32]:
+        """The mean-colour test's float32 constants on the 0–1 scale: the threshold at a level
+        ``m`` (0–1) is ``min(ctol, cfloor + cslope · m)``, ``ctol`` the ``colour_threshold``,
+        ``cfloor`` the ``colour_floor`` and ``cslope = (ctol − cfloor) / knee``; with the
+        scaling off (``colour_knee`` 0, or the threshold at 255: histograms only) ``cfloor = ctol``
+        and ``cslope = 0``."""
+        ctol = np.float32(self.colour_threshold / 255.0)
+        if self.colour_knee <= 0.0 or self.colour_floor >= self.colour_threshold or self.colour_threshold >= 255.0:
+            return {"ctol": ctol, "cfloor": ctol, "cslope": np.float32(0.0)}
+        return {
+            "ctol": ctol,
+            "cfloor": np.float32(self.colour_floor / 255.0),
+            "cslope": np.float32((self.colour_threshold - self.colour_floor) / self.colour_knee),
+        }
 
     def float32(self, grid: Grid) -> dict[str, np.float32]:
         """The float32 constants both backends compute with (so that they agree bit for bit):
         ``dtol`` (depth tolerance, world units), ``kfoot`` / ``ksplat`` (half-side of footprint /
         splat = ``k · f / z``), ``near`` (smallest depth considered), ``halfs`` (half a voxel), the
-        thresholds (``ctol``: the mean-colour one on the 0–1 scale)."""
+        thresholds (``ctol``, ``cfloor``, ``cslope``: the mean-colour one's, :meth:`float32_colour`)."""
         s = np.float32(grid.voxel_size)
         return {
             "dtol": np.float32(self.depth_tolerance * grid.voxel_size),
@@ -78,7 +99,7 @@ class KernelParams:
             "corr": np.float32(self.correlation_threshold),
             "partner": np.float32(self.partner_fraction),
             "minfrac": np.float32(self.min_consistent_fraction),
-            "ctol": np.float32(self.colour_threshold / 255.0),
+            **self.float32_colour(),
         }
 
 

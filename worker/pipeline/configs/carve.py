@@ -100,6 +100,26 @@ class CarveConfig(StageConfig):
     that the voxel's offset from the surface brings on strongly textured objects (fine natural
     textures measure 27–39 levels, the tests' painted sphere 154)."""
 
+    colour_threshold_knee: float = Field(0.0, ge=0.0, le=255.0)
+    """Below this brightness (0–255: the largest channel of the brighter of the two footprints'
+    mean colours) the mean-colour threshold falls linearly from ``colour_threshold`` to
+    ``colour_threshold_floor`` at 0, the same in every channel: texture contrast, in bytes, scales
+    with the light a surface gets, so a threshold that tells sunlit views apart is loose in a cast
+    shadow (synthetic_stele: the shadowed faces' footprints at about half the sunlit ones' levels,
+    BGR medians 61–69 / 80–86 / 93–97 against 121 / 167 / 198; the largest channel, so that a
+    channel dark by the stone's hue keeps its light's threshold). 0: off, the same threshold at
+    every level; no effect with the threshold at 255 (histograms only). Off by default: on
+    synthetic_stele (true cameras, threshold 12) it carves the shadowed air (air bulges on the
+    −x faces 21 → 8–10 % of their samples) but eats as much stone (eaten −x 5 → 12–15 %, lit −y
+    8 → 21 %): accuracy p90 1.515 % off, 1.60–1.62 % with knee 150–160, floor 4–6."""
+
+    colour_threshold_floor: float = Field(6.0, ge=0.0, le=255.0)
+    """The brightness-scaled threshold at brightness 0 (0–255 levels): what the mean colours of
+    a dark footprint of a few pixels vary by from sensor noise (σ ≈ 2 levels a pixel) and
+    compression alone (synthetic_stele: true-surface footprint pairs differ by 4–5 levels at
+    their 80th percentile below 40 levels, 10–12 above 100). At or above ``colour_threshold``:
+    off."""
+
     saturation_level: int = Field(254, ge=1, le=256)
     """A footprint pixel's channel is *clipped* when its byte is at least this (or the exposure
     gain took it to 1): the footprint's mean in that channel is then only a lower bound of what the
