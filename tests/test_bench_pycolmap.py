@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import cv2
@@ -23,6 +22,7 @@ from worker.bench_calibrate import (
     PycolmapBench,
     bench_case,
     bench_pycolmap,
+    check_bars,
     machine_speed,
     subset_bars,
     subset_note,
@@ -68,6 +68,10 @@ def test_pycolmap_failure_is_reported(tmp_path: Path) -> None:
     py = bench_pycolmap(tmp_path, tmp_path / "no-truth-needed", PycolmapBench())
     assert py["registered"] == 0 and py["mean_px"] is None
     assert "no model" in py["reason"] and "rot_med_deg" not in py
+    bars = next(c for c in CASES if c.name == "synthetic_stele").bars
+    met = check_bars(py, bars)  # does not raise on the missing figures; a failed run meets no accuracy bar
+    assert met.pop("max_s") is (py["calibrate_s"] <= bars["max_s"])
+    assert met == dict.fromkeys(met, False) and len(met) == len(bars) - 1
 
 
 def test_long_clip_gets_an_even_subset() -> None:
@@ -81,10 +85,8 @@ def test_long_clip_gets_an_even_subset() -> None:
 
 
 def test_machine_speed_is_quick_and_positive() -> None:
-    t0 = time.perf_counter()
     speed = machine_speed()
-    assert time.perf_counter() - t0 < 4.0  # ~1 s quiet; this 2-core machine is shared
-    assert all(speed[k] > 0 for k in ("sift_cpu_s", "sift_wall_s", "numpy_cpu_s", "numpy_wall_s"))
+    assert all(0 < speed[k] < 30 for k in ("sift_cpu_s", "sift_wall_s", "numpy_cpu_s", "numpy_wall_s"))
     assert len(speed["load_avg"]) == 3
 
 

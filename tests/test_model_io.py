@@ -291,6 +291,8 @@ def test_model_io_errors(tmp_path: Path) -> None:
     for track, element in (([[1, 0], [2, 0]], "(2, 0)"), ([[1, 0], [1, 2]], "(1, 2)"), ([[1, -1]], "(1, -1)")):
         with pytest.raises(ValueError, match=re.escape(f"point 7: track element {element} refers to no keypoint")):
             write_text(Model({1: cam}, {1: seen}, {7: Point3D(7, np.zeros(3), track=track)}), tmp_path / "x")
+    with pytest.raises(ValueError, match=re.escape("point 7: track element (1, 0) refers to no keypoint")):
+        write_text(Model({1: cam}, {}, {7: Point3D(7, np.zeros(3), track=[[1, 0]])}), tmp_path / "x")
     write_text(Model({1: cam}, {1: seen}, {7: Point3D(7, np.zeros(3), track=[[1, 0]])}), tmp_path / "x")
     with pytest.raises(ValueError, match="shape"):
         CameraModel(1, 640, 480, [500.0, 320.0, 240.0])

@@ -158,17 +158,15 @@ def evaluate_model(est: Model, index: dict[str, Any], truth: Path) -> dict[str, 
 
 
 def check_bars(result: dict[str, Any], bars: dict[str, float]) -> dict[str, bool]:
-    """Which of the issue's bars the result meets."""
+    """Which of the issue's bars the result meets (a figure that is missing or ``None``, e.g. of
+    a failed run, meets none)."""
     out: dict[str, bool] = {}
     for key, bar in bars.items():
         if key == "min_registered":
-            out[key] = result.get("registered", 0) >= bar
-        elif key == "focal_pct":
-            out[key] = key in result and abs(result[key]) <= bar
-        elif key == "max_s":
-            out[key] = result.get("calibrate_s", float("inf")) <= bar
-        else:
-            out[key] = result.get(key, float("inf")) <= bar
+            out[key] = (result.get("registered") or 0) >= bar
+            continue
+        value = result.get("calibrate_s" if key == "max_s" else key)
+        out[key] = value is not None and (abs(value) if key == "focal_pct" else value) <= bar
     return out
 
 
@@ -445,6 +443,11 @@ def main() -> int:
         parser.error(f"unknown case(s) {sorted(unknown)}")
     options = JobOptions.model_validate_json(args.options_file.read_text()) if args.options_file else JobOptions()
     pycolmap = PycolmapBench(args.pycolmap_max_frames, args.pycolmap_max_features) if args.pycolmap else None
+    if pycolmap is not None:
+        try:
+            pycolmap.config()  # the flags' ranges, checked before the first case runs
+        except ValueError as e:
+            parser.error(f"--pycolmap-max-frames / --pycolmap-max-features: {e}")
     speed = machine_speed()
     results: list[dict[str, Any]] = []
     for case in CASES:

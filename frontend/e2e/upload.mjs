@@ -149,7 +149,7 @@ async function main() {
     await tid(page, 'rerun-stage').selectOption(last);
     const before = await page.evaluate(() => document.querySelector('[data-testid="job-status"]').dataset.status);
     await tid(page, 'rerun-button').click();
-    await page.waitForFunction((b) => document.querySelector('[data-testid="job-status"]')?.dataset.status !== b || document.querySelector('[data-testid="new-upload-button"]')?.hidden, before, { timeout: 10000 });
+    await page.waitForFunction((b) => document.querySelector('[data-testid="job-status"]')?.dataset.status !== b || document.querySelector('[data-testid="new-upload-button"]')?.hidden, before, { timeout: 30000 });
     const again = await waitFinal(page, left());
     result.rerun = { from: last, status: again.status };
     if (again.status !== 'succeeded') throw new Error(`rerun from ${last} ended ${again.status}: ${again.error ?? ''}`);

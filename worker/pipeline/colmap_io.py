@@ -333,7 +333,8 @@ def _check(model: Model) -> None:
     keypoints = np.array([len(model.images[int(i)].xy) for i in ids], np.int64)
     slot = np.searchsorted(ids, elements[:, 0]).clip(0, max(len(ids) - 1, 0))
     known = (ids[slot] == elements[:, 0]) if len(ids) else np.zeros(len(elements), bool)
-    bad = ~known | (elements[:, 1] < 0) | (elements[:, 1] >= np.where(known, keypoints[slot], 0))
+    count = np.where(known, keypoints[slot], 0) if len(ids) else np.zeros(len(elements), np.int64)
+    bad = ~known | (elements[:, 1] < 0) | (elements[:, 1] >= count)
     if bad.any():
         first = int(np.argmax(bad))
         iid, k = elements[first]

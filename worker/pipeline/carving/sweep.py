@@ -64,8 +64,8 @@ class KernelParams:
     """Below this brightness (0–255: the largest channel of the brighter of a pair's footprint
     means) the mean-colour threshold falls linearly with it to ``colour_floor`` at 0 (0: off,
     the same threshold at every brightness)."""
-    colour_floor: float = 0.0
-    """The threshold at level 0 (0–255 levels)."""
+    colour_floor: float = 6.0
+    """The threshold at level 0 (0–255 levels; ``CarveConfig.colour_threshold_floor``)."""
     saturation_level: int = 256
     """A footprint pixel's channel is clipped when its byte is at least this (≤ 255; 256: off)."""
 
