@@ -202,27 +202,27 @@ class PycolmapBench:
 
 @dataclass
 class StepClock:
-    """A progress callback for :func:`crosscheck.run_pycolmap` that notes the wall and CPU time
+    """A progress callback for :func:`crosscheck.run_pycolmap` that notes the CPU time
     (``time.process_time``: every thread of the process, pycolmap's included) at the start of
-    each of its steps, recognised by the step's progress message."""
+    each of its steps, recognised by the step's progress message (the wall time per step is
+    pycolmap's own ``times_s``)."""
 
-    marks: dict[str, tuple[float, float]] = field(default_factory=dict)
+    marks: dict[str, float] = field(default_factory=dict)
 
     STEPS = (("SIFT", "extract"), ("matching", "match"), ("mapping", "map"))
 
     def __call__(self, _fraction: float, message: str) -> None:
         for word, step in self.STEPS:
             if word in message and step not in self.marks:
-                self.marks[step] = (time.perf_counter(), time.process_time())
+                self.marks[step] = time.process_time()
 
     def cpu_s(self, end_cpu: float) -> dict[str, float | None]:
-        """CPU seconds of each step: from its mark to the next step's, the last to ``end_cpu``
-        (``None`` for a step that never started)."""
-        starts = [self.marks.get(step, (0.0, None))[1] for _word, step in self.STEPS] + [end_cpu]
-        out: dict[str, float | None] = {}
-        for k, (_word, step) in enumerate(self.STEPS):
-            begin, after = starts[k], next((c for c in starts[k + 1 :] if c is not None), end_cpu)
-            out[step] = None if begin is None else round(after - begin, 3)
+        """CPU seconds of each step: from its mark to the next started step's, the last to
+        ``end_cpu`` (``None`` for a step that never started)."""
+        started = [(step, self.marks[step]) for _word, step in self.STEPS if step in self.marks]
+        ends = [begin for _step, begin in started[1:]] + [end_cpu]
+        out: dict[str, float | None] = {step: None for _word, step in self.STEPS}
+        out |= {step: round(end - begin, 3) for (step, begin), end in zip(started, ends, strict=True)}
         return out
 
 

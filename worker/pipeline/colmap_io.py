@@ -331,10 +331,12 @@ def _check(model: Model) -> None:
     owner = np.repeat(point_ids, [len(t) for t in tracks])
     ids = np.array(sorted(model.images), np.int64)
     keypoints = np.array([len(model.images[int(i)].xy) for i in ids], np.int64)
-    slot = np.searchsorted(ids, elements[:, 0]).clip(0, max(len(ids) - 1, 0))
-    known = (ids[slot] == elements[:, 0]) if len(ids) else np.zeros(len(elements), bool)
-    count = np.where(known, keypoints[slot], 0) if len(ids) else np.zeros(len(elements), np.int64)
-    bad = ~known | (elements[:, 1] < 0) | (elements[:, 1] >= count)
+    slot = np.searchsorted(ids, elements[:, 0])
+    known = slot < len(ids)
+    known[known] = ids[slot[known]] == elements[known, 0]
+    count = np.zeros(len(elements), np.int64)  # keypoints of each element's image (0: no image)
+    count[known] = keypoints[slot[known]]
+    bad = (elements[:, 1] < 0) | (elements[:, 1] >= count)
     if bad.any():
         first = int(np.argmax(bad))
         iid, k = elements[first]
