@@ -565,12 +565,9 @@ def refine_step(
     """The vertices after the photo-consistent refinement (:mod:`worker.pipeline.refine`) when it
     is on (``auto``: unless the volume is a visual hull's, see ``RefineConfig.enabled``) and the
     workspace has cameras and frames, else as they are; and what it did."""
-    if cfg.refine.enabled == "off":
-        return vertices, {"skipped": "off"}
-    if cfg.refine.enabled == "auto" and silhouette_carved:
-        return vertices, {
-            "skipped": "auto: the volume was carved from silhouettes (a turntable set on a dark background)"
-        }
+    why = _skip_photometric(cfg.refine.enabled, silhouette_carved)
+    if why is not None:
+        return vertices, {"skipped": why}
     from worker.pipeline import refine  # cv2 and the frames: only when refining
 
     progress(0.75, "refining the surface against the frames")
@@ -583,6 +580,61 @@ def refine_step(
     return refine.refine_surface(vertices, faces, views, cfg.refine, voxel)
 
 
+def _skip_photometric(enabled: str, silhouette_carved: bool) -> str | None:
+    """Why a step that compares the frames (free-space carving, refinement) is skipped, or
+    ``None`` when it runs (``auto``: unless the volume is a visual hull's)."""
+    if enabled == "off":
+        return "off"
+    if enabled == "auto" and silhouette_carved:
+        return "auto: the volume was carved from silhouettes (a turntable set on a dark background)"
+    return None
+
+
+def _clean(occ: NDArray[np.bool_], cfg: MeshConfig, radius: int) -> tuple[NDArray[np.bool_], dict[str, Any]]:
+    """The volume after the opening and the small components' removal, and what they removed."""
+    occ, opened_voxels = open_volume(occ, radius)
+    occ, dropped_components, dropped_voxels = drop_small_components(occ, cfg.min_component_fraction)
+    return occ, {
+        "opening": {"radius": radius, "voxels_removed": opened_voxels}
+        | ({"skipped": "the opening would have removed every voxel"} if opened_voxels is None else {}),
+        "dropped_components": dropped_components,
+        "dropped_voxels": dropped_voxels,
+    }
+
+
+def freespace_step(
+    root: Path,
+    carved: NDArray[np.bool_],
+    cleaned: NDArray[np.bool_],
+    world: NDArray[np.float64],
+    cfg: MeshConfig,
+    silhouette_carved: bool,
+    progress: ProgressFn,
+) -> tuple[NDArray[np.bool_] | None, dict[str, Any]]:
+    """The carved volume after free-space carving from stereo depth maps
+    (:mod:`worker.pipeline.freespace`, the ``cleaned`` volume's surface as the prior depth) when
+    it is on and the workspace has cameras and frames, else ``None``; and what it did."""
+    why = _skip_photometric(cfg.freespace.enabled, silhouette_carved)
+    if why is not None:
+        return None, {"skipped": why}
+    from worker.pipeline import freespace  # cv2 and the frames: only when carving
+
+    try:
+        frames = freespace.workspace_frames(root)
+    except StageError as e:  # cameras that match no frame: the carved volume is still good
+        return None, {"skipped": f"no frames to compare: {e}"}
+    if not frames:
+        return None, {"skipped": "the workspace has no calibration/ or frames/"}
+    progress(0.1, f"free-space carving from stereo depth maps in {min(cfg.freespace.views, len(frames))} frames")
+    net = surface_net(cleaned, cfg.iterations, cfg.relaxation, cfg.shrink_free)
+    vertices = net.vertices @ world[:3, :3].T + world[:3, 3]
+    faces = net.faces if np.linalg.det(world[:3, :3]) > 0 else net.faces[:, ::-1]
+    try:
+        return freespace.carve_free_space(carved, world, (vertices, faces), frames, cfg.freespace)
+    except OSError as e:
+        return None, {"skipped": f"cannot read the frames: {e}"}
+
+
 def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[str, Any]:
     """Mesh ``carve/volume.npz`` into ``surface/surface.npz`` (see the module docstring)."""
     t0 = time.perf_counter()
@@ -590,8 +642,13 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     occ, world, voxel, on_ground = volume.occupancy, volume.world_from_voxel, volume.voxel_size, volume.on_ground
     progress(0.05, f"volume {occ.shape[0]}×{occ.shape[1]}×{occ.shape[2]}, {int(occ.sum())} solid voxels")
     radius = cfg.opening_radius(volume.silhouette_carved)
-    occ, opened_voxels = open_volume(occ, radius)
-    occ, dropped_components, dropped_voxels = drop_small_components(occ, cfg.min_component_fraction)
+    carved = occ
+    occ, cleanup = _clean(carved, cfg, radius)
+    t_free = time.perf_counter()
+    free, free_report = freespace_step(root, carved, occ, world, cfg, volume.silhouette_carved, progress)
+    if free is not None:
+        occ, cleanup = _clean(free, cfg, radius)
+    t_free = time.perf_counter() - t_free
     t1 = time.perf_counter()
     progress(0.3, "building and relaxing the surface net")
     net = surface_net(occ, cfg.iterations, cfg.relaxation, cfg.shrink_free)
@@ -628,10 +685,8 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     return {
         "volume_shape": list(occ.shape),
         "solid_voxels": int(occ.sum()),
-        "opening": {"radius": radius, "voxels_removed": opened_voxels}
-        | ({"skipped": "the opening would have removed every voxel"} if opened_voxels is None else {}),
-        "dropped_components": dropped_components,
-        "dropped_voxels": dropped_voxels,
+        **cleanup,
+        "freespace": free_report,
         "well_composed_added_voxels": net.added_voxels,
         "surface_cubes": len(net.vertices),
         "vertices": len(vertices),
@@ -645,7 +700,8 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
         "refine": refined[1],
         "topology": topo,
         "time_s": {
-            "cleanup": round(t1 - t0, 4),
+            "cleanup": round(t1 - t0 - t_free, 4),
+            "freespace": round(t_free, 4),
             "surface_net": round(t2 - t1, 4),
             "resample": round(t3 - t2, 4),
             "refine": round(t4 - t3, 4),

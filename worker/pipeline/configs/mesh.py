@@ -110,6 +110,81 @@ class RefineConfig(StageConfig):
     context can be created)."""
 
 
+class FreeSpaceConfig(StageConfig):
+    """Free-space carving from plane-sweep depth maps before meshing
+    (:mod:`worker.pipeline.freespace`): small-baseline stereo in the frames cuts away the air
+    that the colour test kept in front of the surface it sees."""
+
+    enabled: Literal["auto", "on", "off"] = "auto"
+    """``on``: carve when the workspace has cameras (``calibration/``) and frames; ``auto``: the
+    same, except for a volume carved from silhouettes (a turntable set on a dark background,
+    where the hull already fixes the outline and a fixed light shades the turning object
+    differently from view to view); ``off``: mesh the carved volume as it is."""
+
+    views: int = Field(32, ge=1, le=1024)
+    """Reference frames, spread evenly over the sequence (each gets a depth map). synthetic_stele,
+    true cameras, ``nearer`` 3 and no fill: accuracy p90 1.26 % of the diagonal with 24, 1.09 %
+    with 48 (1.52 % without free-space carving); with the defaults 0.69 / 0.62 / 0.61 % with 24 /
+    32 / 48 (freespace 12 / 16 / 26 s)."""
+
+    partner_angles: tuple[float, ...] = Field((12.0,), min_length=1, max_length=4)
+    """Angles (degrees, seen from the volume's centre) between a reference frame and its partner
+    frames: two partners per angle, one each side where the path allows. Small angles match
+    reliably but measure depth coarsely (on synthetic_stele partners 3 and 6 frames away, about
+    3° and 6°, left 80 % of the pixels unconfident; 8° and 16° confident on 60 %); with 48
+    references, (8°, 16°) and (12°) give the same accuracy (p90 0.61 %), the second in 26 s
+    instead of 39."""
+
+    nearer: float = Field(14.0, ge=0.0, le=32.0)
+    """Depths searched in front of the carved surface, in voxels: the colour test carves stone
+    too, and ``fill`` can only bring back what the search reaches. synthetic_stele, true cameras
+    (p90 of the accuracy, % of the diagonal; ``fill`` = ``nearer`` − 2): 1.07 % with 6 and no
+    fill, 0.85 / 0.77 / 0.69 / 0.61 % with 6 / 8 / 10 / 14 (freespace 28 / 31 / 30 / 39 s)."""
+
+    deeper: float = Field(16.0, gt=0.0, le=64.0)
+    """Depths searched behind the carved surface, in voxels (along the ray: at grazing angles a
+    few voxels along the normal are many along the ray)."""
+
+    step: float = Field(1.0, gt=0.0, le=4.0)
+    """Depth step, in voxels. synthetic_stele (``nearer`` 3, no fill): p90 1.09 % with 1, 1.14 %
+    with 2 (half the time)."""
+
+    window: int = Field(7, ge=3, le=21)
+    """Side of the NCC window, in pixels."""
+
+    min_score: float = Field(0.6, ge=-1.0, le=1.0)
+    """A pixel's best depth counts when its mean NCC reaches this (synthetic_stele, ``nearer`` 3,
+    no fill: p90 1.09 % with 0.6, 1.10 % with 0.7)."""
+
+    uniqueness: float = Field(0.05, ge=0.0, le=2.0)
+    """… and beats every depth more than two steps away by this much (a flat or double-peaked
+    curve says nothing)."""
+
+    margin: float = Field(2.0, gt=0.0, le=16.0)
+    """A voxel votes empty in a reference when it lies more than this many voxels in front of the
+    measured depth, surface when within it."""
+
+    votes: int = Field(2, ge=1, le=64)
+    """A voxel is carved when at least this many references vote it empty, and more vote empty
+    than surface (synthetic_stele, ``nearer`` 3, no fill: p90 1.09 % with 2, 1.15 % with 3)."""
+
+    fill: float = Field(12.0, ge=0.0, le=32.0)
+    """Reach of the filling, in voxels (0: off): an empty voxel within this many voxels of the
+    carved solid is made solid when at least ``fill_votes`` references see it behind their
+    measured surface (by more than half a voxel, by at most ``fill`` + ``margin`` voxels) and not
+    behind the carved one, and more of them so than see it in front of their measured surface (the
+    colour test also carves stone, where its views disagree: on synthetic_stele with true cameras
+    4.6 voxels deep in the median, 7.8 at the 90th percentile)."""
+
+    fill_votes: int = Field(3, ge=1, le=64)
+    """References that must see an empty voxel behind their surface for it to be filled
+    (synthetic_stele, ``nearer`` 8, ``fill`` 6: p90 0.77 % with 3, 0.74 % with 2)."""
+
+    backend: Literal["auto", "gl", "numpy"] = "auto"
+    """Where the prior depth maps are rendered: ``gl`` (OpenGL 4.3, headless EGL), ``numpy`` (the
+    reference rasteriser) or ``auto`` (GL, NumPy when no GL 4.3 context can be created)."""
+
+
 class MeshConfig(StageConfig):
     """Options of the ``mesh`` stage (binary volume → smooth triangle mesh)."""
 
@@ -158,6 +233,9 @@ class MeshConfig(StageConfig):
     """When the carving box stands on the ground (``carve/volume.npz`` has ``floor_on_ground``),
     leave the mesh open there: the faces on the box's floor are the cut through the object's foot,
     not a surface of it. ``false``: keep them (a closed mesh, e.g. for 3D printing)."""
+
+    freespace: FreeSpaceConfig = FreeSpaceConfig()
+    """Free-space carving from stereo depth maps before meshing (needs cameras and frames)."""
 
     refine: RefineConfig = RefineConfig()
     """Photo-consistent refinement of the mesh after meshing (needs cameras and frames)."""

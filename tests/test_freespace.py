@@ -1,0 +1,146 @@
+"""Free-space carving from plane-sweep depth maps (worker.pipeline.freespace): a textured sphere
+in a volume carved four voxels too fat comes back to its radius where the ring of frames sees it,
+without losing its own voxels; a textureless one keeps its stone; lost stone is filled back; the parts (partner frames,
+the partner pixel maps against the camera model) on exact inputs; the mesh stage's switch."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.scenes import Spheres, TexturedSpheres, ring_cameras
+from worker.pipeline import freespace, mesh
+from worker.pipeline.configs.mesh import FreeSpaceConfig, MeshConfig
+
+RADIUS = 0.8
+VOXEL = 0.04
+N = 56
+LO = np.full(3, -(N - 1) / 2 * VOXEL)
+WORLD = np.diag([VOXEL] * 3 + [1.0])
+WORLD[:3, 3] = LO
+FRAMES = 45
+"""Ring frames 8° apart: partner angles 8° and 16° take the frames 1 and 2 away, the default 12° either."""
+
+
+def _scene_frames(scene: Spheres) -> tuple[list[freespace.Frame], freespace.GreyCache]:
+    camera, poses = ring_cameras(FRAMES)
+    frames = [freespace.Frame(camera, p, Path(p.name)) for p in poses]
+    return frames, freespace.GreyCache(frames, [scene.render(camera, p) for p in poses])
+
+
+def _fat_volume(extra_voxels: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    occ = Spheres(np.zeros((1, 3)), np.array([RADIUS + extra_voxels * VOXEL])).occupancy(LO, VOXEL, (N, N, N))
+    net = mesh.surface_net(occ.astype(bool))
+    return occ.astype(bool), (net.vertices * VOXEL + LO, net.faces)
+
+
+def _radii() -> np.ndarray:
+    idx = np.indices((N, N, N)).reshape(3, -1).T
+    return np.linalg.norm(idx * VOXEL + LO, axis=1).reshape(N, N, N)
+
+
+def _band() -> np.ndarray:
+    """Voxels the ring cameras (1.5 above a circle of radius 4, looking at the centre) face well."""
+    z = (np.indices((N, N, N))[2] * VOXEL + LO[2]).astype(np.float64)
+    return np.abs(z) < 0.35
+
+
+@pytest.fixture(scope="module")
+def fat() -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    return _fat_volume(4.0)
+
+
+def test_textured_sphere_loses_its_air_and_keeps_its_stone(fat: tuple[np.ndarray, tuple]) -> None:
+    occ, surface = fat
+    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+    out, report = freespace.carve_free_space(occ, WORLD, surface, frames, FreeSpaceConfig(views=24), grey)
+    r, band = _radii(), _band()
+    air = occ & (r > RADIUS + 1.5 * VOXEL) & band  # the shell the fat volume adds, clear of the surface
+    stone = occ & (r < RADIUS - 1.5 * VOXEL)
+    assert air.sum() > 1000
+    removed = 1 - (out & air).sum() / air.sum()
+    assert removed > 0.8, removed
+    assert (stone & ~out).sum() / stone.sum() < 0.005
+    assert (out & ~occ).sum() < 0.01 * air.sum()  # nothing to fill around a fat volume
+    assert report["references"] == 24 and report["voxels_carved"] == int((occ & ~out).sum())
+    assert report["confident_share_median"] > 0.3
+
+
+def test_textureless_sphere_keeps_its_stone(fat: tuple[np.ndarray, tuple]) -> None:
+    class Plain(Spheres):
+        def albedo(self, points: np.ndarray) -> np.ndarray:
+            return np.full((len(points), 3), 140.0)
+
+    occ, surface = fat
+    frames, grey = _scene_frames(Plain(np.zeros((1, 3)), np.array([RADIUS])))
+    out, report = freespace.carve_free_space(occ, WORLD, surface, frames, FreeSpaceConfig(views=8), grey)
+    carved = occ & ~out
+    # only the outline against the background correlates: what goes is air, the stone stays
+    assert (carved & (_radii() < RADIUS - 0.5 * VOXEL)).sum() < 0.001 * occ.sum()
+    assert report["confident_share_median"] < 0.2
+
+
+def test_filling_brings_back_carved_stone() -> None:
+    thin, surface = _fat_volume(-3.0)  # stone carved 3 voxels deep all round
+    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+    cfg = FreeSpaceConfig(views=24, nearer=6, fill=5, deeper=4)
+    out, report = freespace.carve_free_space(thin, WORLD, surface, frames, cfg, grey)
+    lost = (_radii() < RADIUS - 0.5 * VOXEL) & ~thin & _band()
+    assert lost.sum() > 1000
+    back = (out & lost).sum() / lost.sum()
+    assert back > 0.6, back
+    air = out & ~thin & (_radii() > RADIUS + 1.5 * VOXEL)
+    assert air.sum() < 0.05 * report["voxels_filled"]
+    off = freespace.carve_free_space(thin, WORLD, surface, frames, FreeSpaceConfig(views=4, fill=0), grey)
+    assert off[1]["voxels_filled"] == 0 and not (off[0] & ~thin).any()
+
+
+def test_partners_are_on_both_sides_at_the_asked_angles() -> None:
+    camera, poses = ring_cameras(FRAMES)
+    frames = [freespace.Frame(camera, p, Path(p.name)) for p in poses]
+    assert sorted(freespace.partner_indices(10, frames, np.zeros(3), (8.0, 16.0))) == [8, 9, 11, 12]
+    assert sorted(freespace.partner_indices(0, frames, np.zeros(3), (8.0,))) == [1, 44]
+    assert freespace.partner_indices(0, frames, np.zeros(3), (1.0,)) == []  # nothing within ½–2×
+    assert freespace.reference_indices(3, 10) == [0, 4, 9] and freespace.reference_indices(20, 4) == [0, 1, 2, 3]
+
+
+def test_partner_pixel_maps_match_the_camera_model() -> None:
+    camera, poses = ring_cameras(FRAMES)  # RADIAL with k1 = -0.04
+    ref, other = poses[3], poses[5]
+    rays = freespace.pixel_rays(camera, 20, 10, 300, 230)
+    depth = np.random.default_rng(0).uniform(3.0, 4.5, rays.shape[:2]).astype(np.float32)
+    a = other.R @ ref.R.T
+    mx, my = freespace.pixel_maps(camera, (rays @ a.T).astype(np.float32), other.t - a @ ref.t, depth)
+    cam_points = rays * depth[..., None]
+    world = (cam_points.reshape(-1, 3) - ref.t) @ ref.R
+    # the rays go back to their pixels in the reference, and the maps are the partner's projection
+    back = camera.project(cam_points.reshape(-1, 3)).reshape((*rays.shape[:2], 2))
+    np.testing.assert_allclose(back[0, 0], [20, 10], atol=1e-3)
+    np.testing.assert_allclose(back[-1, -1], [299, 229], atol=1e-3)
+    want = camera.project(world @ other.R.T + other.t).reshape((*rays.shape[:2], 2))
+    np.testing.assert_allclose(np.stack([mx, my], axis=-1), want, atol=2e-3)
+    behind = freespace.pixel_maps(
+        camera, np.array([[[0.0, 0.0, -1.0]]], np.float32), np.zeros(3), np.ones((1, 1), np.float32)
+    )
+    assert behind[0][0, 0] < -1e5
+
+
+def test_mesh_stage_carves_free_space_unless_off_or_a_visual_hull(tmp_path: Path) -> None:
+    from tests.test_colour_export import _workspace
+
+    root = _workspace(tmp_path, None)  # frames and cameras of two spheres, their exact volume
+    off = MeshConfig(refine={"enabled": "off"}, freespace={"enabled": "off"})
+    assert mesh.run(root, root, off, lambda f, m: None)["freespace"] == {"skipped": "off"}
+    wide = MeshConfig(refine={"enabled": "off"}, freespace={"partner_angles": [30.0]})  # its 12 views are 30° apart
+    assert (
+        mesh.run(root, root, MeshConfig(refine={"enabled": "off"}), lambda f, m: None)["freespace"]["references"] == 0
+    )
+    on = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
+    assert on["references"] >= 2 and on["voxels_carved"] < 0.01 * on["solid_before"]  # exact: little to carve
+    with np.load(root / "carve" / "volume.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(root / "carve" / "volume.npz", **arrays, silhouette_carved=np.bool_(True))
+    hull = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
+    assert "silhouette" in hull["skipped"]

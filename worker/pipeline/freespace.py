@@ -1,0 +1,296 @@
+"""Free-space carving from plane-sweep depth maps: the air that the colour test kept is cut away
+where small-baseline stereo sees the surface behind it.
+
+Voxel carving decides each voxel from a few widely spread views; where their colours agree by
+chance (low contrast in shadow, the ground seen through low air, a face only the ends of the path
+see) it keeps air. Neighbouring frames of the footage see the same surface from a few degrees
+apart, where window correlation is reliable even on faint texture. For ``views`` reference frames
+spread evenly over the sequence:
+
+1. **Prior depth**: the depth map of the carved surface (its SurfaceNet, rendered by the colour
+   stage's GL or NumPy sampler, option ``backend``) gives each pixel a depth ``d₀``.
+2. **Plane sweep** (Collins 1996), per pixel along its own ray: depths ``d₀ + δ`` for δ from
+   ``-nearer`` to ``deeper`` voxels (step ``step``); each depth's 3D point is projected into the
+   partner frames (those whose direction from the surface the reference sees is closest to each
+   of ``partner_angles`` degrees from the reference's, two each: both sides of a path), the
+   partner image is resampled there (``cv2.remap``), and the score is the mean over the
+   partners of the zero-mean NCC over a ``window`` × ``window`` window (box filters; exposure
+   and white balance cancel).
+3. **Confidence**: a pixel's best depth counts when its score reaches ``min_score``, it is not at
+   either end of the range, and it beats every depth more than two steps away by ``uniqueness``
+   (a flat or ambiguous curve says nothing).
+4. **Free-space votes** (the free-space constraint of volumetric fusion, Curless & Levoy 1996):
+   a solid voxel projecting to a confident pixel votes *empty* when it lies more than ``margin``
+   voxels in front of the measured depth, *surface* when within ``margin`` of it. A voxel is
+   carved when at least ``votes`` reference frames vote it empty and more vote it empty than
+   surface.
+
+Only voxels are removed: the carved volume stays the bound, and what no reference sees
+confidently keeps the colour test's decision.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from worker.pipeline.colmap_io import CameraModel, ImagePose
+from worker.pipeline.colour import make_sampler, select_views
+from worker.pipeline.colour_np import project
+from worker.pipeline.configs.mesh import FreeSpaceConfig
+from worker.pipeline.mesh import vertex_normals
+from worker.pipeline.stage_io import read_calibration, read_frames
+
+_MIN_STD = 2.0
+"""Window standard deviations below this (grey levels; sensor noise) count as this much."""
+_CROP_PAD = 8
+"""Pixels kept around the prior depth map's footprint when a reference is cropped to it."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One registered frame: its camera, cam_from_world pose and image file."""
+
+    camera: CameraModel
+    pose: ImagePose
+    file: Path
+
+
+def workspace_frames(root: Path) -> list[Frame] | None:
+    """Every registered frame of the job workspace ``root`` in sequence order, ``None`` when it
+    has no ``calibration/`` or frames."""
+    if not (root / "calibration").is_dir() or not (root / "frames" / "index.json").is_file():
+        return None
+    views = select_views(read_frames(root)["frames"], read_calibration(root), 0, {}, root / "frames")
+    return [Frame(v.camera, v.pose, v.file) for v in views]
+
+
+class GreyCache:
+    """(H, W) float32 grey images of the frames, read once when first asked for."""
+
+    def __init__(self, frames: list[Frame], images: list[NDArray[np.uint8]] | None = None) -> None:
+        self._frames = frames
+        self._grey: dict[int, NDArray[np.float32]] = {}
+        if images is not None:
+            for i, img in enumerate(images):
+                self._grey[i] = _grey(img)
+
+    def __getitem__(self, i: int) -> NDArray[np.float32]:
+        if i not in self._grey:
+            image = cv2.imread(str(self._frames[i].file), cv2.IMREAD_COLOR)
+            if image is None:
+                raise OSError(f"cannot read frame {self._frames[i].file.name}")
+            self._grey[i] = _grey(image)
+        return self._grey[i]
+
+
+def _grey(image: NDArray[Any]) -> NDArray[np.float32]:
+    g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return np.asarray(g, np.float32)
+
+
+def reference_indices(count: int, n: int) -> list[int]:
+    """``count`` frame indices spread evenly over ``n`` frames (all when ``count ≥ n``)."""
+    if count >= n:
+        return list(range(n))
+    return sorted({round(x) for x in np.linspace(0, n - 1, count)})
+
+
+def partner_indices(ref: int, frames: list[Frame], target: NDArray[np.float64], angles: tuple[float, ...]) -> list[int]:
+    """The partners of frame ``ref`` (module docstring, step 2): for each of ``angles`` (degrees)
+    the frame whose direction from ``target`` (3,) is closest to that angle from the reference's
+    (none when that is beyond 2× or under ½× the angle), then among the frames at an angle within
+    ±25 % of the first's the one farthest from it (the other side of the path)."""
+    centres = np.array([f.pose.center for f in frames])
+    d = centres - target
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    angle = np.degrees(np.arccos(np.clip(d @ d[ref], -1.0, 1.0)))
+    angle[ref] = np.inf
+    out: list[int] = []
+    for a in angles:
+        fit = np.abs(angle - a)
+        fit[out] = np.inf
+        first = int(np.argmin(fit))
+        if not (0.5 * a <= angle[first] <= 2.0 * a):
+            continue
+        out.append(first)
+        band = np.flatnonzero((np.abs(angle - angle[first]) <= 0.25 * angle[first]) & np.isfinite(fit))
+        band = band[band != first]
+        if len(band):
+            out.append(int(band[np.argmax(np.linalg.norm(d[band] - d[first], axis=1))]))
+    return out
+
+
+def pixel_rays(camera: CameraModel, x0: int, y0: int, x1: int, y1: int) -> NDArray[np.float64]:
+    """(h, w, 3) camera-frame rays with z = 1 through the pixels of the crop [x0, x1) × [y0, y1)
+    (the RADIAL distortion undone, ``cv2.undistortPoints``)."""
+    uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
+    dist = np.array([camera.params[3], camera.params[4], 0.0, 0.0])
+    xy = cv2.undistortPoints(pix, camera.K, dist).reshape((*uu.shape, 2))
+    return np.concatenate([xy, np.ones((*uu.shape, 1))], axis=2)
+
+
+def pixel_maps(
+    camera: CameraModel, ray_in: NDArray[np.float32], b: NDArray[np.float64], depth: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The (h, w) float32 pixel coordinates (x, y; far off the image behind the camera) in a
+    partner frame of the reference points ``depth · ray + ...``: ``ray_in`` (h, w, 3) the
+    reference's rays in the partner's frame, ``b`` (3,) the reference's centre there (the
+    RADIAL model of :meth:`CameraModel.project`)."""
+    f, cx, cy, k1, k2 = (float(x) for x in camera.params)
+    x = depth * ray_in[..., 0] + np.float32(b[0])
+    y = depth * ray_in[..., 1] + np.float32(b[1])
+    z = depth * ray_in[..., 2] + np.float32(b[2])
+    ahead = z > 1e-6
+    inv = np.where(ahead, 1.0 / np.where(ahead, z, 1.0), 0.0).astype(np.float32)
+    x *= inv
+    y *= inv
+    scale = np.float32(f)
+    if k1 or k2:
+        r2 = x * x + y * y
+        scale = np.float32(f) * (1.0 + np.float32(k1) * r2 + np.float32(k2) * r2 * r2)
+    mx = np.where(ahead, scale * x + np.float32(cx), np.float32(-1e6)).astype(np.float32)
+    my = np.where(ahead, scale * y + np.float32(cy), np.float32(-1e6)).astype(np.float32)
+    return mx, my
+
+
+def _box(a: NDArray[Any], window: int) -> NDArray[np.float32]:
+    return np.asarray(cv2.boxFilter(a, -1, (window, window), normalize=True, borderType=cv2.BORDER_REFLECT))
+
+
+def sweep_depths(
+    ref: Frame,
+    grey: GreyCache,
+    ref_index: int,
+    partners: list[Frame],
+    partner_index: list[int],
+    prior: NDArray[np.float32],
+    deltas: NDArray[np.float64],
+    cfg: FreeSpaceConfig,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], tuple[int, int], NDArray[np.float64]]:
+    """The plane sweep of one reference (module docstring, steps 2–3) around its (H, W) prior
+    depth map (``inf`` off the surface); ``deltas`` (L,) world offsets along the depth. Returns the
+    (h, w) measured depths and (h, w) confidence of the crop around the prior's footprint, and
+    the crop's (x0, y0)."""
+    valid_full = np.isfinite(prior)
+    rows, cols = np.flatnonzero(valid_full.any(axis=1)), np.flatnonzero(valid_full.any(axis=0))
+    height, width = prior.shape
+    y0, y1 = max(int(rows[0]) - _CROP_PAD, 0), min(int(rows[-1]) + _CROP_PAD + 1, height)
+    x0, x1 = max(int(cols[0]) - _CROP_PAD, 0), min(int(cols[-1]) + _CROP_PAD + 1, width)
+    valid = valid_full[y0:y1, x0:x1]
+    d0 = np.where(valid, prior[y0:y1, x0:x1], 0.0).astype(np.float64)
+    h, w = d0.shape
+    rays = pixel_rays(ref.camera, x0, y0, x1, y1).reshape(-1, 3)
+    image = np.ascontiguousarray(grey[ref_index][y0:y1, x0:x1])
+    mean_i = _box(image, cfg.window)
+    std_i = np.sqrt(np.maximum(_box(image * image, cfg.window) - mean_i * mean_i, _MIN_STD**2))
+    scores = np.full((len(deltas), h, w), -2.0, np.float32)
+    # partner_from_ref = (A, b): x_partner = A x_ref + b, so a ray's point at depth d is d·(A r) + b
+    moves = []
+    for frame in partners:
+        a = frame.pose.R @ ref.pose.R.T
+        moves.append(((rays @ a.T).reshape(h, w, 3).astype(np.float32), frame.pose.t - a @ ref.pose.t))
+    for k, delta in enumerate(deltas):
+        depth = (d0 + delta).astype(np.float32)
+        total = np.zeros((h, w), np.float32)
+        count = np.zeros((h, w), np.float32)
+        for frame, j, (ray_in, b) in zip(partners, partner_index, moves, strict=True):
+            mx, my = pixel_maps(frame.camera, ray_in, b, depth)
+            other = cv2.remap(grey[j], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            inside = _box((other >= 0).astype(np.float32), cfg.window) > 0.999
+            other = np.maximum(other, 0.0)
+            mean_o = _box(other, cfg.window)
+            std_o = np.sqrt(np.maximum(_box(other * other, cfg.window) - mean_o * mean_o, _MIN_STD**2))
+            ncc = (_box(image * other, cfg.window) - mean_i * mean_o) / (std_i * std_o)
+            total += np.where(inside, ncc, 0.0)
+            count += inside
+        scores[k] = np.where(count >= min(2, len(partners)), total / np.maximum(count, 1.0), -2.0)
+    best = np.argmax(scores, axis=0)
+    peak = np.take_along_axis(scores, best[None], axis=0)[0]
+    levels = np.arange(len(deltas))[:, None, None]
+    rival = np.max(np.where(np.abs(levels - best[None]) > 2, scores, -2.0), axis=0)
+    confident = valid & (peak >= cfg.min_score) & (best > 0) & (best < len(deltas) - 1)
+    confident &= peak - rival >= cfg.uniqueness
+    return d0 + deltas[best], confident, (x0, y0), d0
+
+
+def carve_free_space(
+    occupancy: NDArray[np.bool_],
+    world_from_voxel: NDArray[np.float64],
+    surface: tuple[NDArray[np.float64], NDArray[np.integer]],
+    frames: list[Frame],
+    cfg: FreeSpaceConfig,
+    grey: GreyCache | None = None,
+) -> tuple[NDArray[np.bool_], dict[str, Any]]:
+    """The (X, Y, Z) occupancy with the voxels that stereo sees through removed (module
+    docstring), and figures for the report. ``surface``: (V, 3) world vertices and (F, 3) faces
+    of the carved solid's surface (the prior depth); ``world_from_voxel`` (4, 4)."""
+    t0 = time.perf_counter()
+    grey = grey if grey is not None else GreyCache(frames)
+    voxel = float(np.cbrt(abs(np.linalg.det(world_from_voxel[:3, :3]))))
+    solid = np.argwhere(occupancy)
+    shell = np.zeros((0, 3), np.int64)
+    if cfg.fill > 0:  # the empty voxels within reach of the solid, where stone may have been carved
+        near = ndimage.distance_transform_edt(~occupancy) <= cfg.fill + cfg.margin
+        shell = np.argwhere(near & ~occupancy)
+    index = np.concatenate([solid, shell])
+    points = index.astype(np.float64) @ world_from_voxel[:3, :3].T + world_from_voxel[:3, 3]
+    target = points[: len(solid)].mean(axis=0)
+    empty = np.zeros(len(index), np.int32)
+    on_surface = np.zeros(len(index), np.int32)
+    behind = np.zeros(len(index), np.int32)
+    deltas = np.arange(-cfg.nearer, cfg.deeper + 1e-9, cfg.step) * voxel
+    margin, thickness = cfg.margin * voxel, (cfg.fill + cfg.margin) * voxel
+    vertices, faces = surface
+    sampler, backend = make_sampler(cfg.backend, vertices, faces, vertices, vertex_normals(vertices, faces), 1)
+    refs = reference_indices(cfg.views, len(frames))
+    confident_share: list[float] = []
+    used = 0
+    try:
+        for r in refs:
+            partners = partner_indices(r, frames, target, cfg.partner_angles)
+            prior = sampler.depth_map(frames[r].camera, frames[r].pose)
+            if len(partners) < 2 or not np.isfinite(prior).any():
+                continue
+            depth, confident, (x0, y0), d0 = sweep_depths(
+                frames[r], grey, r, [frames[j] for j in partners], partners, prior, deltas, cfg
+            )
+            used += 1
+            confident_share.append(float(confident.sum()) / max(int(np.isfinite(prior).sum()), 1))
+            uv, z = project(frames[r].camera, frames[r].pose, points)
+            px = np.floor(uv + 0.5).astype(np.int64) - np.array([x0, y0])
+            h, w = depth.shape
+            inb = np.flatnonzero((z > 0) & (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < w) & (px[:, 1] < h))
+            inb = inb[confident[px[inb, 1], px[inb, 0]]]
+            zi, measured = z[inb], depth[px[inb, 1], px[inb, 0]]
+            empty[inb[zi < measured - margin]] += 1
+            on_surface[inb[np.abs(zi - measured) <= margin]] += 1
+            # behind the measured surface, within reach, and not hidden behind the carved one
+            hidden = zi > d0[px[inb, 1], px[inb, 0]] + voxel
+            behind[inb[(zi > measured + 0.5 * voxel) & (zi <= measured + thickness) & ~hidden]] += 1
+    finally:
+        sampler.release()
+    n = len(solid)
+    carve = (empty[:n] >= cfg.votes) & (empty[:n] > on_surface[:n])
+    fill = (behind[n:] >= cfg.fill_votes) & (behind[n:] > empty[n:])
+    out = occupancy.copy()
+    out[tuple(solid[carve].T)] = False
+    out[tuple(shell[fill].T)] = True
+    report = {
+        "backend": backend,
+        "references": used,
+        "confident_share_median": round(float(np.median(confident_share)), 4) if confident_share else 0.0,
+        "voxels_carved": int(carve.sum()),
+        "voxels_filled": int(fill.sum()),
+        "solid_before": n,
+        "time_s": round(time.perf_counter() - t0, 3),
+    }
+    return out, report
