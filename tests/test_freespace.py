@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from tests.scenes import Spheres, TexturedSpheres, ring_cameras
 from worker.pipeline import freespace, mesh
@@ -64,7 +65,10 @@ def test_textured_sphere_loses_its_air_and_keeps_its_stone(fat: tuple[np.ndarray
     assert removed > 0.8, removed
     assert (stone & ~out).sum() / stone.sum() < 0.005
     assert (out & ~occ).sum() < 0.01 * air.sum()  # nothing to fill around a fat volume
-    assert report["references"] == 24 and report["voxels_carved"] == int((occ & ~out).sum())
+    assert report["references"] == 24 and report["voxels_carved"] - report["void_voxels_closed"] == int(
+        (occ & ~out).sum()
+    )
+    assert (ndimage.binary_fill_holes(out) == out).all()  # no hidden pocket left
     assert report["confident_share_median"] > 0.3
 
 

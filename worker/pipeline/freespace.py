@@ -24,9 +24,12 @@ spread evenly over the sequence:
    voxels in front of the measured depth, *surface* when within ``margin`` of it. A voxel is
    carved when at least ``votes`` reference frames vote it empty and more vote it empty than
    surface.
+5. **Filling**: an empty voxel within ``fill`` voxels of the solid that at least
+   ``fill_votes`` references see behind their measured surface (and not behind the carved one),
+   and more than see through it, is made solid again: the colour test carves stone too.
 
-Only voxels are removed: the carved volume stays the bound, and what no reference sees
-confidently keeps the colour test's decision.
+Voids closed off from the outside (a wrong depth far behind the surface carves a hidden pocket)
+are filled. What no reference sees confidently keeps the colour test's decision.
 """
 
 from __future__ import annotations
@@ -284,12 +287,16 @@ def carve_free_space(
     out = occupancy.copy()
     out[tuple(solid[carve].T)] = False
     out[tuple(shell[fill].T)] = True
+    closed = ndimage.binary_fill_holes(out)  # a wrong depth far behind the surface carves a hidden void
+    voids = int(np.count_nonzero(closed & ~out))
+    out = closed
     report = {
         "backend": backend,
         "references": used,
         "confident_share_median": round(float(np.median(confident_share)), 4) if confident_share else 0.0,
         "voxels_carved": int(carve.sum()),
         "voxels_filled": int(fill.sum()),
+        "void_voxels_closed": voids,
         "solid_before": n,
         "time_s": round(time.perf_counter() - t0, 3),
     }
