@@ -148,3 +148,21 @@ def test_mesh_stage_carves_free_space_unless_off_or_a_visual_hull(tmp_path: Path
     np.savez(root / "carve" / "volume.npz", **arrays, silhouette_carved=np.bool_(True))
     hull = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
     assert "silhouette" in hull["skipped"]
+
+
+def test_grey_frames_are_read_once_and_few_are_kept(tmp_path: Path) -> None:
+    import cv2
+
+    camera, poses = ring_cameras(5)
+    frames = []
+    for k, p in enumerate(poses):
+        cv2.imwrite(str(tmp_path / p.name), np.full((camera.height, camera.width, 3), 10 * k, np.uint8))
+        frames.append(freespace.Frame(camera, p, tmp_path / p.name))
+    cache = freespace.GreyCache(frames, capacity=2)
+    assert cache[3][0, 0] == 30 and cache[1][0, 0] == 10 and cache[3] is cache[3]
+    first = cache[3]
+    cache[0]  # evicts frame 1, the least recently used
+    assert cache[3] is first
+    (tmp_path / poses[1].name).unlink()
+    with pytest.raises(OSError, match="cannot read frame"):
+        cache[1]

@@ -35,6 +35,7 @@ are filled. What no reference sees confidently keeps the colour test's decision.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,21 +77,28 @@ def workspace_frames(root: Path) -> list[Frame] | None:
 
 
 class GreyCache:
-    """(H, W) float32 grey images of the frames, read once when first asked for."""
+    """(H, W) float32 grey images of the frames, read when first asked for; the ``capacity``
+    most recently used are kept (the references go in sequence order and their partners are
+    near them, so a few suffice: a float32 1080p frame takes 8 MB). ``images``: the frames'
+    images given instead (all kept)."""
 
-    def __init__(self, frames: list[Frame], images: list[NDArray[np.uint8]] | None = None) -> None:
+    def __init__(self, frames: list[Frame], images: list[NDArray[Any]] | None = None, capacity: int = 12) -> None:
         self._frames = frames
-        self._grey: dict[int, NDArray[np.float32]] = {}
-        if images is not None:
-            for i, img in enumerate(images):
-                self._grey[i] = _grey(img)
+        self._capacity = capacity if images is None else max(capacity, len(images))
+        self._grey: OrderedDict[int, NDArray[np.float32]] = OrderedDict()
+        for i, img in enumerate(images or []):
+            self._grey[i] = _grey(img)
 
     def __getitem__(self, i: int) -> NDArray[np.float32]:
-        if i not in self._grey:
-            image = cv2.imread(str(self._frames[i].file), cv2.IMREAD_COLOR)
-            if image is None:
-                raise OSError(f"cannot read frame {self._frames[i].file.name}")
-            self._grey[i] = _grey(image)
+        if i in self._grey:
+            self._grey.move_to_end(i)
+            return self._grey[i]
+        image = cv2.imread(str(self._frames[i].file), cv2.IMREAD_COLOR)
+        if image is None:
+            raise OSError(f"cannot read frame {self._frames[i].file.name}")
+        self._grey[i] = _grey(image)
+        while len(self._grey) > self._capacity:
+            self._grey.popitem(last=False)
         return self._grey[i]
 
 
