@@ -56,7 +56,11 @@ def fat() -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
 def test_textured_sphere_loses_its_air_and_keeps_its_stone(fat: tuple[np.ndarray, tuple]) -> None:
     occ, surface = fat
     frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
-    out, report = freespace.carve_free_space(occ, WORLD, surface, frames, FreeSpaceConfig(views=24), grey)
+    told: list[float] = []
+    out, report = freespace.carve_free_space(
+        occ, WORLD, surface, frames, FreeSpaceConfig(views=24), grey, lambda f, m: told.append(f)
+    )
+    assert len(told) == 24 and told == sorted(told) and told[0] >= 0 and told[-1] < 1  # one step per reference
     r, band = _radii(), _band()
     air = occ & (r > RADIUS + 1.5 * VOXEL) & band  # the shell the fat volume adds, clear of the surface
     stone = occ & (r < RADIUS - 1.5 * VOXEL)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -240,10 +241,12 @@ def carve_free_space(
     frames: list[Frame],
     cfg: FreeSpaceConfig,
     grey: GreyCache | None = None,
+    progress: Callable[[float, str], None] | None = None,
 ) -> tuple[NDArray[np.bool_], dict[str, Any]]:
     """The (X, Y, Z) occupancy with the voxels that stereo sees through removed (module
     docstring), and figures for the report. ``surface``: (V, 3) world vertices and (F, 3) faces
-    of the carved solid's surface (the prior depth); ``world_from_voxel`` (4, 4)."""
+    of the carved solid's surface (the prior depth); ``world_from_voxel`` (4, 4); ``progress``
+    is told the share of references done."""
     t0 = time.perf_counter()
     grey = grey if grey is not None else GreyCache(frames)
     voxel = float(np.cbrt(abs(np.linalg.det(world_from_voxel[:3, :3]))))
@@ -266,7 +269,9 @@ def carve_free_space(
     confident_share: list[float] = []
     used = 0
     try:
-        for r in refs:
+        for done, r in enumerate(refs):
+            if progress is not None:
+                progress(done / len(refs), f"stereo depth map {done + 1} of {len(refs)} (frame {r + 1})")
             partners = partner_indices(r, frames, target, cfg.partner_angles)
             prior = sampler.depth_map(frames[r].camera, frames[r].pose)
             if len(partners) < 2 or not np.isfinite(prior).any():

@@ -570,7 +570,7 @@ def refine_step(
         return vertices, {"skipped": why}
     from worker.pipeline import refine  # cv2 and the frames: only when refining
 
-    progress(0.75, "refining the surface against the frames")
+    progress(0.6, "refining the surface against the frames")
     try:
         views = refine.workspace_views(root, cfg.refine.views)
     except StageError as e:  # cameras that match no frame: the mesh is still good without
@@ -630,7 +630,9 @@ def freespace_step(
     vertices = net.vertices @ world[:3, :3].T + world[:3, 3]
     faces = net.faces if np.linalg.det(world[:3, :3]) > 0 else net.faces[:, ::-1]
     try:
-        return freespace.carve_free_space(carved, world, (vertices, faces), frames, cfg.freespace)
+        return freespace.carve_free_space(
+            carved, world, (vertices, faces), frames, cfg.freespace, None, lambda f, m: progress(0.1 + 0.35 * f, m)
+        )
     except OSError as e:
         return None, {"skipped": f"cannot read the frames: {e}"}
 
@@ -650,13 +652,13 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
         occ, cleanup = _clean(free, cfg, radius)
     t_free = time.perf_counter() - t_free
     t1 = time.perf_counter()
-    progress(0.3, "building and relaxing the surface net")
+    progress(0.5, "building and relaxing the surface net")
     net = surface_net(occ, cfg.iterations, cfg.relaxation, cfg.shrink_free)
     t2 = time.perf_counter()
     faces_full = len(net.faces)
     scale = np.ones(3)
     if cfg.max_faces is not None and faces_full > cfg.max_faces:
-        progress(0.7, f"resampling the volume for at most {cfg.max_faces} faces (now {faces_full})")
+        progress(0.55, f"resampling the volume for at most {cfg.max_faces} faces (now {faces_full})")
         net, scale = coarsened_net(occ, cfg.max_faces, faces_full, cfg)
         voxel *= float(np.mean(scale))
     floor_faces = 0
