@@ -119,10 +119,10 @@ STAGES: tuple[Stage, ...] = (
         name="mesh",
         target="worker.pipeline.mesh:run",
         config=MeshConfig,
-        weight=0.4,
+        weight=1.5,
         inputs=("carve", "frames", "calibration"),
         outputs=("surface",),
-        summary="SurfaceNets (Gibson 1998) over the carved volume (opened), relaxed, decimated, refined by multi-view NCC",
+        summary="stereo free-space carving, SurfaceNets (Gibson 1998) over the volume (opened), relaxed, refined by NCC",
     ),
     Stage(
         name="colour",
