@@ -170,3 +170,24 @@ def test_grey_frames_are_read_once_and_few_are_kept(tmp_path: Path) -> None:
     (tmp_path / poses[1].name).unlink()
     with pytest.raises(OSError, match="cannot read frame"):
         cache[1]
+    cv2.imwrite(str(tmp_path / poses[2].name), np.zeros((camera.height // 2, camera.width // 2, 3), np.uint8))
+    with pytest.raises(OSError, match=f"is {camera.width // 2}×{camera.height // 2}, its camera"):
+        cache[2]  # frames that are not the camera's size: the stage skips the step and says why
+
+
+def test_a_volume_no_reference_sees_is_left_as_it_is(fat: tuple[np.ndarray, tuple]) -> None:
+    occ, surface = fat
+    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+    out, report = freespace.carve_free_space(occ, WORLD, surface, frames[:1], FreeSpaceConfig(), grey)
+    assert report["references"] == 0 and (out == occ).all()
+
+
+def test_a_mirrored_grid_carves_the_same_voxels(fat: tuple[np.ndarray, tuple]) -> None:
+    occ, surface = fat
+    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+    cfg = FreeSpaceConfig(views=6)
+    out, _ = freespace.carve_free_space(occ, WORLD, surface, frames, cfg, grey)
+    swap = WORLD[:, [1, 0, 2, 3]]  # voxel (i, j, k) → the world point of (j, i, k): det < 0
+    mirrored = occ.transpose(1, 0, 2)
+    out_m, _ = freespace.carve_free_space(mirrored, swap, surface, frames, cfg, grey)
+    assert (out_m.transpose(1, 0, 2) == out).all() and (occ & ~out).sum() > 100

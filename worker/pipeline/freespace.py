@@ -11,8 +11,8 @@ spread evenly over the sequence:
    stage's GL or NumPy sampler, option ``backend``) gives each pixel a depth ``d₀``.
 2. **Plane sweep** (Collins 1996), per pixel along its own ray: depths ``d₀ + δ`` for δ from
    ``-nearer`` to ``deeper`` voxels (step ``step``); each depth's 3D point is projected into the
-   partner frames (those whose direction from the surface the reference sees is closest to each
-   of ``partner_angles`` degrees from the reference's, two each: both sides of a path), the
+   partner frames (those whose direction from the centroid of the solid voxels tested is closest
+   to each of ``partner_angles`` degrees from the reference's, two each: both sides of a path), the
    partner image is resampled there (``cv2.remap``), and the score is the mean over the
    partners of the zero-mean NCC over a ``window`` × ``window`` window (box filters; exposure
    and white balance cancel).
@@ -24,7 +24,7 @@ spread evenly over the sequence:
    voxels in front of the measured depth, *surface* when within ``margin`` of it. A voxel is
    carved when at least ``votes`` reference frames vote it empty and more vote it empty than
    surface.
-5. **Filling**: an empty voxel within ``fill`` voxels of the solid that at least
+5. **Filling**: an empty voxel within ``fill`` + ``margin`` voxels of the solid that at least
    ``fill_votes`` references see behind their measured surface (and not behind the carved one),
    and more than see through it, is made solid again: the colour test carves stone too.
 
@@ -94,9 +94,15 @@ class GreyCache:
         if i in self._grey:
             self._grey.move_to_end(i)
             return self._grey[i]
-        image = cv2.imread(str(self._frames[i].file), cv2.IMREAD_COLOR)
+        frame = self._frames[i]
+        image = cv2.imread(str(frame.file), cv2.IMREAD_COLOR)
         if image is None:
-            raise OSError(f"cannot read frame {self._frames[i].file.name}")
+            raise OSError(f"cannot read frame {frame.file.name}")
+        if image.shape[:2] != (frame.camera.height, frame.camera.width):
+            raise OSError(
+                f"frame {frame.file.name} is {image.shape[1]}×{image.shape[0]}, "
+                f"its camera {frame.camera.width}×{frame.camera.height}"
+            )
         self._grey[i] = _grey(image)
         while len(self._grey) > self._capacity:
             self._grey.popitem(last=False)
@@ -146,7 +152,8 @@ def pixel_rays(camera: CameraModel, x0: int, y0: int, x1: int, y1: int) -> NDArr
     uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
     pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
     dist = np.array([camera.params[3], camera.params[4], 0.0, 0.0])
-    xy = cv2.undistortPoints(pix, camera.K, dist).reshape((*uu.shape, 2))
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)  # the default 5 steps leave ~0.6 px
+    xy = cv2.undistortPoints(pix, camera.K, dist, None, None, None, criteria).reshape((*uu.shape, 2))
     return np.concatenate([xy, np.ones((*uu.shape, 1))], axis=2)
 
 
@@ -179,24 +186,26 @@ def _box(a: NDArray[Any], window: int) -> NDArray[np.float32]:
 
 
 def sweep_depths(
-    ref: Frame,
+    frames: list[Frame],
     grey: GreyCache,
     ref_index: int,
-    partners: list[Frame],
     partner_index: list[int],
     prior: NDArray[np.float32],
     deltas: NDArray[np.float64],
     cfg: FreeSpaceConfig,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], tuple[int, int], NDArray[np.float64]]:
-    """The plane sweep of one reference (module docstring, steps 2–3) around its (H, W) prior
-    depth map (``inf`` off the surface); ``deltas`` (L,) world offsets along the depth. Returns the
-    (h, w) measured depths and (h, w) confidence of the crop around the prior's footprint, and
-    the crop's (x0, y0)."""
+    """The plane sweep of the reference ``frames[ref_index]`` against ``frames[j]`` for j in
+    ``partner_index`` (module docstring, steps 2–3) around its (H, W) prior depth map (``inf``
+    off the surface); ``deltas`` (L,) world offsets along the depth. Returns, over the crop
+    around the prior's footprint, the (h, w) measured depths, their (h, w) confidence, the
+    crop's (x0, y0) and its (h, w) prior depths (0 off the surface)."""
+    ref = frames[ref_index]
+    pad = max(_CROP_PAD, cfg.window // 2 + 1)
     valid_full = np.isfinite(prior)
     rows, cols = np.flatnonzero(valid_full.any(axis=1)), np.flatnonzero(valid_full.any(axis=0))
     height, width = prior.shape
-    y0, y1 = max(int(rows[0]) - _CROP_PAD, 0), min(int(rows[-1]) + _CROP_PAD + 1, height)
-    x0, x1 = max(int(cols[0]) - _CROP_PAD, 0), min(int(cols[-1]) + _CROP_PAD + 1, width)
+    y0, y1 = max(int(rows[0]) - pad, 0), min(int(rows[-1]) + pad + 1, height)
+    x0, x1 = max(int(cols[0]) - pad, 0), min(int(cols[-1]) + pad + 1, width)
     valid = valid_full[y0:y1, x0:x1]
     d0 = np.where(valid, prior[y0:y1, x0:x1], 0.0).astype(np.float64)
     h, w = d0.shape
@@ -205,17 +214,18 @@ def sweep_depths(
     mean_i = _box(image, cfg.window)
     std_i = np.sqrt(np.maximum(_box(image * image, cfg.window) - mean_i * mean_i, _MIN_STD**2))
     scores = np.full((len(deltas), h, w), -2.0, np.float32)
-    # partner_from_ref = (A, b): x_partner = A x_ref + b, so a ray's point at depth d is d·(A r) + b
+    # partner_from_ref (R, t): x_partner = R x_ref + t, so a ray's point at depth d is d·(R r) + t
     moves = []
-    for frame in partners:
-        a = frame.pose.R @ ref.pose.R.T
-        moves.append(((rays @ a.T).reshape(h, w, 3).astype(np.float32), frame.pose.t - a @ ref.pose.t))
+    for j in partner_index:
+        partner_from_ref_r = frames[j].pose.R @ ref.pose.R.T
+        partner_from_ref_t = frames[j].pose.t - partner_from_ref_r @ ref.pose.t
+        moves.append(((rays @ partner_from_ref_r.T).reshape(h, w, 3).astype(np.float32), partner_from_ref_t))
     for k, delta in enumerate(deltas):
         depth = (d0 + delta).astype(np.float32)
         total = np.zeros((h, w), np.float32)
         count = np.zeros((h, w), np.float32)
-        for frame, j, (ray_in, b) in zip(partners, partner_index, moves, strict=True):
-            mx, my = pixel_maps(frame.camera, ray_in, b, depth)
+        for j, (ray_in, t_in) in zip(partner_index, moves, strict=True):
+            mx, my = pixel_maps(frames[j].camera, ray_in, t_in, depth)
             other = cv2.remap(grey[j], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
             inside = _box((other >= 0).astype(np.float32), cfg.window) > 0.999
             other = np.maximum(other, 0.0)
@@ -224,14 +234,36 @@ def sweep_depths(
             ncc = (_box(image * other, cfg.window) - mean_i * mean_o) / (std_i * std_o)
             total += np.where(inside, ncc, 0.0)
             count += inside
-        scores[k] = np.where(count >= min(2, len(partners)), total / np.maximum(count, 1.0), -2.0)
+        scored = (count >= min(2, len(partner_index))) & (depth > 0)  # a point behind the reference: none
+        scores[k] = np.where(scored, total / np.maximum(count, 1.0), -2.0)
     best = np.argmax(scores, axis=0)
     peak = np.take_along_axis(scores, best[None], axis=0)[0]
-    levels = np.arange(len(deltas))[:, None, None]
-    rival = np.max(np.where(np.abs(levels - best[None]) > 2, scores, -2.0), axis=0)
+    rival = np.full((h, w), -2.0, np.float32)
+    for k in range(len(deltas)):  # the best score more than two steps from the peak
+        np.maximum(rival, np.where(np.abs(k - best) > 2, scores[k], -2.0), out=rival)
     confident = valid & (peak >= cfg.min_score) & (best > 0) & (best < len(deltas) - 1)
     confident &= peak - rival >= cfg.uniqueness
     return d0 + deltas[best], confident, (x0, y0), d0
+
+
+def candidate_voxels(occupancy: NDArray[np.bool_], cfg: FreeSpaceConfig) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(S, 3) indices of the solid voxels a reference can see through — within ``deeper`` +
+    ``margin`` + 1 voxels of an empty one (the sweep reaches no deeper) — and (E, 3) of the empty
+    voxels within ``fill`` + ``margin`` of the solid (none when ``fill`` is 0). The distance
+    transforms run on the solid's bounding box grown by the reach (memory ∝ that box)."""
+    found = np.argwhere(occupancy)
+    if len(found) == 0:
+        return np.zeros((0, 3), np.intp), np.zeros((0, 3), np.intp)
+    reach = int(np.ceil(cfg.fill + cfg.margin)) + 1
+    lo = np.maximum(found.min(axis=0) - reach, 0)
+    hi = np.minimum(found.max(axis=0) + reach + 1, occupancy.shape)
+    crop = occupancy[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    inner = ndimage.distance_transform_edt(crop) <= cfg.deeper + cfg.margin + 1
+    solid = np.argwhere(crop & inner) + lo
+    if cfg.fill <= 0:
+        return solid, np.zeros((0, 3), np.intp)
+    near = ndimage.distance_transform_edt(~crop) <= cfg.fill + cfg.margin
+    return solid, np.argwhere(near & ~crop) + lo
 
 
 def carve_free_space(
@@ -250,11 +282,7 @@ def carve_free_space(
     t0 = time.perf_counter()
     grey = grey if grey is not None else GreyCache(frames)
     voxel = float(np.cbrt(abs(np.linalg.det(world_from_voxel[:3, :3]))))
-    solid = np.argwhere(occupancy)
-    shell = np.zeros((0, 3), np.int64)
-    if cfg.fill > 0:  # the empty voxels within reach of the solid, where stone may have been carved
-        near = ndimage.distance_transform_edt(~occupancy) <= cfg.fill + cfg.margin
-        shell = np.argwhere(near & ~occupancy)
+    solid, shell = candidate_voxels(occupancy, cfg)
     index = np.concatenate([solid, shell])
     points = index.astype(np.float64) @ world_from_voxel[:3, :3].T + world_from_voxel[:3, 3]
     target = points[: len(solid)].mean(axis=0)
@@ -265,7 +293,7 @@ def carve_free_space(
     margin, thickness = cfg.margin * voxel, (cfg.fill + cfg.margin) * voxel
     vertices, faces = surface
     sampler, backend = make_sampler(cfg.backend, vertices, faces, vertices, vertex_normals(vertices, faces), 1)
-    refs = reference_indices(cfg.views, len(frames))
+    refs = reference_indices(cfg.views, len(frames)) if len(index) else []
     confident_share: list[float] = []
     used = 0
     try:
@@ -276,9 +304,7 @@ def carve_free_space(
             prior = sampler.depth_map(frames[r].camera, frames[r].pose)
             if len(partners) < 2 or not np.isfinite(prior).any():
                 continue
-            depth, confident, (x0, y0), d0 = sweep_depths(
-                frames[r], grey, r, [frames[j] for j in partners], partners, prior, deltas, cfg
-            )
+            depth, confident, (x0, y0), d0 = sweep_depths(frames, grey, r, partners, prior, deltas, cfg)
             used += 1
             confident_share.append(float(confident.sum()) / max(int(np.isfinite(prior).sum()), 1))
             uv, z = project(frames[r].camera, frames[r].pose, points)
@@ -300,17 +326,18 @@ def carve_free_space(
     out = occupancy.copy()
     out[tuple(solid[carve].T)] = False
     out[tuple(shell[fill].T)] = True
-    closed = ndimage.binary_fill_holes(out)  # a wrong depth far behind the surface carves a hidden void
-    voids = int(np.count_nonzero(closed & ~out))
-    out = closed
+    # a wrong depth far behind the surface carves a hidden pocket: its voxels go back
+    pockets = ndimage.binary_fill_holes(out) & occupancy & ~out
+    out |= pockets
     report = {
         "backend": backend,
         "references": used,
         "confident_share_median": round(float(np.median(confident_share)), 4) if confident_share else 0.0,
         "voxels_carved": int(carve.sum()),
         "voxels_filled": int(fill.sum()),
-        "void_voxels_closed": voids,
-        "solid_before": n,
+        "void_voxels_closed": int(np.count_nonzero(pockets)),
+        "solid_tested": n,
+        "solid_before": int(np.count_nonzero(occupancy)),
         "time_s": round(time.perf_counter() - t0, 3),
     }
     return out, report

@@ -128,7 +128,7 @@ class FreeSpaceConfig(StageConfig):
     32 / 48 (freespace 12 / 16 / 26 s)."""
 
     partner_angles: tuple[float, ...] = Field((12.0,), min_length=1, max_length=4)
-    """Angles (degrees, seen from the volume's centre) between a reference frame and its partner
+    """Angles (degrees, seen from the centroid of the solid voxels tested) between a reference frame and its partner
     frames: two partners per angle, one each side where the path allows. Small angles match
     reliably but measure depth coarsely (on synthetic_stele partners 3 and 6 frames away, about
     3° and 6°, left 80 % of the pixels unconfident; 8° and 16° confident on 60 %); with 48
@@ -141,9 +141,10 @@ class FreeSpaceConfig(StageConfig):
     (p90 of the accuracy, % of the diagonal; ``fill`` = ``nearer`` − 2): 1.07 % with 6 and no
     fill, 0.85 / 0.77 / 0.69 / 0.61 % with 6 / 8 / 10 / 14 (freespace 28 / 31 / 30 / 39 s)."""
 
-    deeper: float = Field(16.0, gt=0.0, le=64.0)
+    deeper: float = Field(24.0, gt=0.0, le=64.0)
     """Depths searched behind the carved surface, in voxels (along the ray: at grazing angles a
-    few voxels along the normal are many along the ray)."""
+    few voxels along the normal are many along the ray). synthetic_stele, true cameras: p90
+    1.38 / 0.59 / 0.48 / 0.48 % with 10 / 16 / 24 / 32 (freespace 17 / 17 / 18 / 18 s)."""
 
     step: float = Field(1.0, gt=0.0, le=4.0)
     """Depth step, in voxels. synthetic_stele (``nearer`` 3, no fill): p90 1.09 % with 1, 1.14 %
@@ -169,8 +170,8 @@ class FreeSpaceConfig(StageConfig):
     than surface (synthetic_stele, ``nearer`` 3, no fill: p90 1.09 % with 2, 1.15 % with 3)."""
 
     fill: float = Field(12.0, ge=0.0, le=32.0)
-    """Reach of the filling, in voxels (0: off): an empty voxel within this many voxels of the
-    carved solid is made solid when at least ``fill_votes`` references see it behind their
+    """Reach of the filling, in voxels (0: off): an empty voxel within this many voxels (+
+    ``margin``) of the carved solid is made solid when at least ``fill_votes`` references see it behind their
     measured surface (by more than half a voxel, by at most ``fill`` + ``margin`` voxels) and not
     behind the carved one, and more of them so than see it in front of their measured surface (the
     colour test also carves stone, where its views disagree: on synthetic_stele with true cameras
