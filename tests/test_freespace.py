@@ -13,7 +13,9 @@ from scipy import ndimage
 
 from tests.scenes import Spheres, TexturedSpheres, ring_cameras
 from worker.pipeline import freespace, mesh
+from worker.pipeline.colour import View
 from worker.pipeline.configs.mesh import FreeSpaceConfig, MeshConfig
+from worker.pipeline.runner import StageError
 
 RADIUS = 0.8
 VOXEL = 0.04
@@ -25,9 +27,9 @@ FRAMES = 45
 """Ring frames 8° apart: partner angles 8° and 16° take the frames 1 and 2 away, the default 12° either."""
 
 
-def _scene_frames(scene: Spheres) -> tuple[list[freespace.Frame], freespace.GreyCache]:
+def _scene_frames(scene: Spheres) -> tuple[list[View], freespace.GreyCache]:
     camera, poses = ring_cameras(FRAMES)
-    frames = [freespace.Frame(camera, p, Path(p.name)) for p in poses]
+    frames = [View(k, Path(p.name), camera, p, np.ones(3)) for k, p in enumerate(poses)]
     return frames, freespace.GreyCache(frames, [scene.render(camera, p) for p in poses])
 
 
@@ -107,7 +109,7 @@ def test_filling_brings_back_carved_stone() -> None:
 
 def test_partners_are_on_both_sides_at_the_asked_angles() -> None:
     camera, poses = ring_cameras(FRAMES)
-    frames = [freespace.Frame(camera, p, Path(p.name)) for p in poses]
+    frames = [View(k, Path(p.name), camera, p, np.ones(3)) for k, p in enumerate(poses)]
     assert sorted(freespace.partner_indices(10, frames, np.zeros(3), (8.0, 16.0))) == [8, 9, 11, 12]
     assert sorted(freespace.partner_indices(0, frames, np.zeros(3), (8.0,))) == [1, 44]
     assert freespace.partner_indices(0, frames, np.zeros(3), (1.0,)) == []  # nothing within ½–2×
@@ -161,17 +163,17 @@ def test_grey_frames_are_read_once_and_few_are_kept(tmp_path: Path) -> None:
     frames = []
     for k, p in enumerate(poses):
         cv2.imwrite(str(tmp_path / p.name), np.full((camera.height, camera.width, 3), 10 * k, np.uint8))
-        frames.append(freespace.Frame(camera, p, tmp_path / p.name))
+        frames.append(View(k, tmp_path / p.name, camera, p, np.ones(3)))
     cache = freespace.GreyCache(frames, capacity=2)
     assert cache[3][0, 0] == 30 and cache[1][0, 0] == 10 and cache[3] is cache[3]
     first = cache[3]
     cache[0]  # evicts frame 1, the least recently used
     assert cache[3] is first
     (tmp_path / poses[1].name).unlink()
-    with pytest.raises(OSError, match="cannot read frame"):
+    with pytest.raises(StageError, match="cannot read frame"):
         cache[1]
     cv2.imwrite(str(tmp_path / poses[2].name), np.zeros((camera.height // 2, camera.width // 2, 3), np.uint8))
-    with pytest.raises(OSError, match=f"is {camera.width // 2}×{camera.height // 2}, its camera"):
+    with pytest.raises(StageError, match=f"is {camera.width // 2}×{camera.height // 2} but its camera"):
         cache[2]  # frames that are not the camera's size: the stage skips the step and says why
 
 

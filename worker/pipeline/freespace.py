@@ -37,7 +37,6 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +45,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from worker.pipeline.colmap_io import CameraModel, ImagePose
-from worker.pipeline.colour import make_sampler, select_views
+from worker.pipeline.colmap_io import CameraModel
+from worker.pipeline.colour import View, make_sampler, read_frame, select_views
 from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import FreeSpaceConfig
 from worker.pipeline.mesh import vertex_normals
@@ -59,22 +58,12 @@ _CROP_PAD = 8
 """Pixels kept around the prior depth map's footprint when a reference is cropped to it."""
 
 
-@dataclass(frozen=True)
-class Frame:
-    """One registered frame: its camera, cam_from_world pose and image file."""
-
-    camera: CameraModel
-    pose: ImagePose
-    file: Path
-
-
-def workspace_frames(root: Path) -> list[Frame] | None:
-    """Every registered frame of the job workspace ``root`` in sequence order, ``None`` when it
-    has no ``calibration/`` or frames."""
+def workspace_frames(root: Path) -> list[View] | None:
+    """Every registered frame of the job workspace ``root`` in sequence order (the colour
+    stage's views), ``None`` when it has no ``calibration/`` or frames."""
     if not (root / "calibration").is_dir() or not (root / "frames" / "index.json").is_file():
         return None
-    views = select_views(read_frames(root)["frames"], read_calibration(root), 0, {}, root / "frames")
-    return [Frame(v.camera, v.pose, v.file) for v in views]
+    return select_views(read_frames(root)["frames"], read_calibration(root), 0, {}, root / "frames")
 
 
 class GreyCache:
@@ -83,7 +72,7 @@ class GreyCache:
     near them, so a few suffice: a float32 1080p frame takes 8 MB). ``images``: the frames'
     images given instead (all kept)."""
 
-    def __init__(self, frames: list[Frame], images: list[NDArray[Any]] | None = None, capacity: int = 12) -> None:
+    def __init__(self, frames: list[View], images: list[NDArray[Any]] | None = None, capacity: int = 12) -> None:
         self._frames = frames
         self._capacity = capacity if images is None else max(capacity, len(images))
         self._grey: OrderedDict[int, NDArray[np.float32]] = OrderedDict()
@@ -94,15 +83,7 @@ class GreyCache:
         if i in self._grey:
             self._grey.move_to_end(i)
             return self._grey[i]
-        frame = self._frames[i]
-        image = cv2.imread(str(frame.file), cv2.IMREAD_COLOR)
-        if image is None:
-            raise OSError(f"cannot read frame {frame.file.name}")
-        if image.shape[:2] != (frame.camera.height, frame.camera.width):
-            raise OSError(
-                f"frame {frame.file.name} is {image.shape[1]}×{image.shape[0]}, "
-                f"its camera {frame.camera.width}×{frame.camera.height}"
-            )
+        image = read_frame(self._frames[i])  # StageError when unreadable or not its camera's size
         self._grey[i] = _grey(image)
         while len(self._grey) > self._capacity:
             self._grey.popitem(last=False)
@@ -121,7 +102,7 @@ def reference_indices(count: int, n: int) -> list[int]:
     return sorted({round(x) for x in np.linspace(0, n - 1, count)})
 
 
-def partner_indices(ref: int, frames: list[Frame], target: NDArray[np.float64], angles: tuple[float, ...]) -> list[int]:
+def partner_indices(ref: int, frames: list[View], target: NDArray[np.float64], angles: tuple[float, ...]) -> list[int]:
     """The partners of frame ``ref`` (module docstring, step 2): for each of ``angles`` (degrees)
     the frame whose direction from ``target`` (3,) is closest to that angle from the reference's
     (none when that is beyond 2× or under ½× the angle), then among the frames at an angle within
@@ -186,7 +167,7 @@ def _box(a: NDArray[Any], window: int) -> NDArray[np.float32]:
 
 
 def sweep_depths(
-    frames: list[Frame],
+    frames: list[View],
     grey: GreyCache,
     ref_index: int,
     partner_index: list[int],
@@ -270,7 +251,7 @@ def carve_free_space(
     occupancy: NDArray[np.bool_],
     world_from_voxel: NDArray[np.float64],
     surface: tuple[NDArray[np.float64], NDArray[np.integer]],
-    frames: list[Frame],
+    frames: list[View],
     cfg: FreeSpaceConfig,
     grey: GreyCache | None = None,
     progress: Callable[[float, str], None] | None = None,

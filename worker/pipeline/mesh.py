@@ -580,6 +580,18 @@ def refine_step(
     return refine.refine_surface(vertices, faces, views, cfg.refine, voxel)
 
 
+def net_in_world(
+    net: SurfaceNet, world: NDArray[np.float64], scale: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """(V, 3) world vertices and (F, 3) faces of a net over a grid whose voxel → world transform
+    is ``world`` (4, 4), its voxels ``scale`` (3,) times the grid's (a resampled net); a mirroring
+    transform flips the faces so that they stay outward."""
+    world_from_net = world[:3, :3] * (np.ones(3) if scale is None else scale)[None, :]
+    vertices = net.vertices @ world_from_net.T + world[:3, 3]
+    faces = net.faces[:, ::-1].copy() if np.linalg.det(world[:3, :3]) < 0 else net.faces
+    return vertices, faces
+
+
 def _skip_photometric(enabled: str, silhouette_carved: bool) -> str | None:
     """Why a step that compares the frames (free-space carving, refinement) is skipped, or
     ``None`` when it runs (``auto``: unless the volume is a visual hull's)."""
@@ -626,15 +638,13 @@ def freespace_step(
     if not frames:
         return None, {"skipped": "the workspace has no calibration/ or frames/"}
     progress(0.1, f"free-space carving from stereo depth maps in {min(cfg.freespace.views, len(frames))} frames")
-    net = surface_net(cleaned, cfg.iterations, cfg.relaxation, cfg.shrink_free)
-    vertices = net.vertices @ world[:3, :3].T + world[:3, 3]
-    faces = net.faces if np.linalg.det(world[:3, :3]) > 0 else net.faces[:, ::-1]
+    surface = net_in_world(surface_net(cleaned, cfg.iterations, cfg.relaxation, cfg.shrink_free), world)
     try:
         return freespace.carve_free_space(
-            carved, world, (vertices, faces), frames, cfg.freespace, None, lambda f, m: progress(0.1 + 0.35 * f, m)
+            carved, world, surface, frames, cfg.freespace, None, lambda f, m: progress(0.1 + 0.35 * f, m)
         )
-    except OSError as e:
-        return None, {"skipped": f"cannot read the frames: {e}"}
+    except StageError as e:  # a frame unreadable or not its camera's size: the carved volume is still good
+        return None, {"skipped": f"cannot compare the frames: {e}"}
 
 
 def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[str, Any]:
@@ -664,11 +674,7 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     floor_faces = 0
     if on_ground and cfg.open_at_ground:
         net, floor_faces = open_floor(net)
-    world_from_net = world[:3, :3] * scale[None, :]
-    vertices = net.vertices @ world_from_net.T + world[:3, 3]
-    faces = net.faces
-    if np.linalg.det(world[:3, :3]) < 0:  # a mirroring world_from_voxel flips orientation
-        faces = faces[:, ::-1].copy()
+    vertices, faces = net_in_world(net, world, scale)
     t3 = time.perf_counter()
     refined = refine_step(root, vertices, faces, cfg, voxel, volume.silhouette_carved, progress)
     vertices = refined[0]
