@@ -28,8 +28,9 @@ spread evenly over the sequence:
    ``fill_votes`` references see behind their measured surface (and not behind the carved one),
    and more than see through it, is made solid again: the colour test carves stone too.
 
-Voids closed off from the outside (a wrong depth far behind the surface carves a hidden pocket)
-are filled. What no reference sees confidently keeps the colour test's decision.
+Pockets closed off from the outside (a wrong depth far behind the surface carves one, the filling
+can close one over a hollow) are made solid: no camera sees them. What no reference sees
+confidently keeps the colour test's decision; with no reference at all the volume is unchanged.
 """
 
 from __future__ import annotations
@@ -307,8 +308,9 @@ def carve_free_space(
     out = occupancy.copy()
     out[tuple(solid[carve].T)] = False
     out[tuple(shell[fill].T)] = True
-    # a wrong depth far behind the surface carves a hidden pocket: its voxels go back
-    pockets = ndimage.binary_fill_holes(out) & occupancy & ~out
+    # pockets closed off from the outside (a wrong depth far behind the surface carves one, filling
+    # can close one over a hollow) are seen by no camera: solid, so that the mesh has no inner faces
+    pockets = ndimage.binary_fill_holes(out) & ~out if used else np.zeros_like(out)
     out |= pockets
     report = {
         "backend": backend,
