@@ -32,7 +32,11 @@ def test_schemathesis_finds_no_server_error_or_schema_violation(
     live: Service, small_video: Path, tmp_path: Path
 ) -> None:
     with live.client() as c, small_video.open("rb") as fh:
-        job = c.post("/api/v1/jobs", files={"file": ("clip.mp4", fh)}, data={"until": "ingest"}).json()
+        # a fuzzed rerun runs the later stages on this clip: keep them small
+        options = '{"carve": {"resolution": 32}}'
+        job = c.post(
+            "/api/v1/jobs", files={"file": ("clip.mp4", fh)}, data={"until": "ingest", "options": options}
+        ).json()
         live.wait_job(job["id"])
         meta = f"filename {base64.b64encode(b'part.mp4').decode()}"
         r = c.post(

@@ -64,7 +64,9 @@ def test_tus_upload_to_finished_track_with_artifacts(service: Service, small_vid
         assert options.headers["Tus-Version"] == "1.0.0"
         assert "creation" in options.headers["Tus-Extension"]
         upload_id = upload(c, small_video)
-        r = c.post("/api/v1/jobs", json={"upload_id": upload_id, "options": {"track": {"max_features": 150}}})
+        r = c.post(
+            "/api/v1/jobs", json={"upload_id": upload_id, "options": {"track": {"max_features": 150}}, "until": "track"}
+        )
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
         assert r.json()["input_info"]["frame_count"] == 30
@@ -78,7 +80,8 @@ def test_tus_upload_to_finished_track_with_artifacts(service: Service, small_vid
     stages = {s["name"]: s for s in job["stages"]}  # type: ignore[attr-defined]
     assert stages["ingest"]["metrics"]["kept"] == 30
     assert stages["track"]["metrics"]["tracks"] > 50
-    assert all(s["wall_time_s"] > 0 for s in stages.values())
+    assert stages["ingest"]["wall_time_s"] > 0 and stages["track"]["wall_time_s"] > 0
+    assert {s["status"] for name, s in stages.items() if name not in ("ingest", "track")} == {"pending"}
     with service.client() as c:
         arts = {a["path"]: a for a in c.get(f"/api/v1/jobs/{job_id}/artifacts").json()}
         assert {"reports/ingest.json", "reports/track.json", "tracks/tracks.npz", "frames/index.json"} <= set(arts)
