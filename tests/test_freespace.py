@@ -71,10 +71,8 @@ def test_textured_sphere_loses_its_air_and_keeps_its_stone(fat: tuple[np.ndarray
     assert removed > 0.8, removed
     assert (stone & ~out).sum() / stone.sum() < 0.005
     assert (out & ~occ).sum() < 0.01 * air.sum()  # nothing to fill around a fat volume
-    assert report["references"] == 24 and report["voxels_carved"] - report["void_voxels_closed"] == int(
-        (occ & ~out).sum()
-    )
-    assert (ndimage.binary_fill_holes(out) == out).all()  # no hidden pocket left
+    assert report["references"] == 24 and report["voxels_carved"] == int((occ & ~out).sum())
+    assert report["voxels_filled"] == int((out & ~occ).sum())
     assert report["confident_share_median"] > 0.3
 
 
@@ -141,16 +139,24 @@ def test_mesh_stage_carves_free_space_unless_off_or_a_visual_hull(tmp_path: Path
     from tests.test_colour_export import _workspace
 
     root = _workspace(tmp_path, None)  # frames and cameras of two spheres, their exact volume
-    off = MeshConfig(refine={"enabled": "off"}, freespace={"enabled": "off"})
-    assert mesh.run(root, root, off, lambda f, m: None)["freespace"] == {"skipped": "off"}
-    wide = MeshConfig(refine={"enabled": "off"}, freespace={"partner_angles": [30.0]})  # its 12 views are 30° apart
-    assert (
-        mesh.run(root, root, MeshConfig(refine={"enabled": "off"}), lambda f, m: None)["freespace"]["references"] == 0
-    )
-    on = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
-    assert on["references"] >= 2 and on["voxels_carved"] < 0.01 * on["solid_before"]  # exact: little to carve
     with np.load(root / "carve" / "volume.npz") as z:
         arrays = {k: z[k] for k in z.files}
+    # a sealed cavity deep inside a sphere (no camera sees it): solid once free space is carved
+    occ = arrays["occupancy"].astype(bool)
+    depth = ndimage.distance_transform_edt(occ)
+    centre = np.unravel_index(np.argmax(depth), occ.shape)
+    assert depth[centre] > 6
+    cavity = np.linalg.norm(np.indices(occ.shape).T - np.array(centre), axis=-1).T <= 3
+    np.savez(root / "carve" / "volume.npz", **(arrays | {"occupancy": (occ & ~cavity).astype(np.uint8)}))
+    off = MeshConfig(refine={"enabled": "off"}, freespace={"enabled": "off"})
+    report = mesh.run(root, root, off, lambda f, m: None)
+    assert report["freespace"] == {"skipped": "off"} and report["solid_voxels"] <= occ.sum() - cavity.sum()
+    wide = MeshConfig(refine={"enabled": "off"}, freespace={"partner_angles": [30.0]})  # its 12 views are 30° apart
+    none = mesh.run(root, root, MeshConfig(refine={"enabled": "off"}), lambda f, m: None)["freespace"]
+    assert none["references"] == 0 and none["voxels_filled"] == 0  # nothing seen: the volume as carved
+    on = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
+    assert on["references"] >= 2 and on["voxels_carved"] < 0.01 * on["solid_before"]  # exact: little to carve
+    assert on["pocket_voxels_closed"]["hollow"] >= cavity.sum()
     np.savez(root / "carve" / "volume.npz", **arrays, silhouette_carved=np.bool_(True))
     hull = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
     assert "silhouette" in hull["skipped"]
@@ -180,8 +186,11 @@ def test_grey_frames_are_read_once_and_few_are_kept(tmp_path: Path) -> None:
 def test_a_volume_no_reference_sees_is_left_as_it_is(fat: tuple[np.ndarray, tuple]) -> None:
     occ, surface = fat
     frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
-    out, report = freespace.carve_free_space(occ, WORLD, surface, frames[:1], FreeSpaceConfig(), grey)
-    assert report["references"] == 0 and (out == occ).all()
+    hollow = occ.copy()
+    hollow[N // 2 - 2 : N // 2 + 2, N // 2 - 2 : N // 2 + 2, N // 2 - 2 : N // 2 + 2] = False  # a sealed cavity
+    out, report = freespace.carve_free_space(hollow, WORLD, surface, frames[:1], FreeSpaceConfig(), grey)
+    assert report["references"] == 0 and (out == hollow).all()
+    assert report["pocket_voxels_closed"] == {"carved_here": 0, "hollow": 0}
 
 
 def test_a_mirrored_grid_carves_the_same_voxels(fat: tuple[np.ndarray, tuple]) -> None:
@@ -193,3 +202,20 @@ def test_a_mirrored_grid_carves_the_same_voxels(fat: tuple[np.ndarray, tuple]) -
     mirrored = occ.transpose(1, 0, 2)
     out_m, _ = freespace.carve_free_space(mirrored, swap, surface, frames, cfg, grey)
     assert (out_m.transpose(1, 0, 2) == out).all() and (occ & ~out).sum() > 100
+
+
+def test_pockets_are_the_empty_voxels_closed_off_from_the_outside() -> None:
+    block = np.zeros((12, 12, 12), bool)
+    block[2:10, 2:10, 2:10] = True
+    sealed = block.copy()
+    sealed[4:7, 4:7, 4:7] = False  # a cavity no camera sees
+    assert (mesh.pockets(sealed) == (block & ~sealed)).all()
+    open_ = sealed.copy()
+    open_[5, 5, 7:10] = False  # a channel from the cavity to the air around the block
+    assert not mesh.pockets(open_).any()
+    corner = sealed.copy()
+    corner[7, 7, 7] = corner[8, 8, 8] = corner[9, 9, 9] = False  # each touches the next by a corner only
+    assert mesh.pockets(corner).sum() == 27 + 2  # faces connect empty voxels, as for the net
+    border = np.ones((8, 8, 8), bool)
+    border[0, :3, :3] = False  # empty against the box's border: the outside
+    assert not mesh.pockets(border).any()

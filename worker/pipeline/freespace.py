@@ -28,9 +28,13 @@ spread evenly over the sequence:
    ``fill_votes`` references see behind their measured surface (and not behind the carved one),
    and more than see through it, is made solid again: the colour test carves stone too.
 
-Pockets closed off from the outside (a wrong depth far behind the surface carves one, the filling
-can close one over a hollow) are made solid: no camera sees them. What no reference sees
-confidently keeps the colour test's decision; with no reference at all the volume is unchanged.
+Then every pocket closed off from the outside (:func:`worker.pipeline.mesh.pockets`) is made
+solid. The carve stage leaves none (a plane sweep removes surface voxels only, so its empty space
+stays connected to the outside), so each is of this step's making: a void its votes carved inside
+the solid (a wrong depth far behind the surface), or a hollow its filling closed over where
+references measured a surface across it (the colour test carves stone too). What no reference
+sees confidently keeps the colour test's decision; with no reference at all the volume is
+unchanged.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ from worker.pipeline.colmap_io import CameraModel
 from worker.pipeline.colour import View, make_sampler, read_frame, select_views
 from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import FreeSpaceConfig
-from worker.pipeline.mesh import vertex_normals
+from worker.pipeline.mesh import pockets, vertex_normals
 from worker.pipeline.stage_io import read_calibration, read_frames
 
 _MIN_STD = 2.0
@@ -230,9 +234,10 @@ def sweep_depths(
 
 def candidate_voxels(occupancy: NDArray[np.bool_], cfg: FreeSpaceConfig) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """(S, 3) indices of the solid voxels a reference can see through — within ``deeper`` +
-    ``margin`` + 1 voxels of an empty one (the sweep reaches no deeper) — and (E, 3) of the empty
-    voxels within ``fill`` + ``margin`` of the solid (none when ``fill`` is 0). The distance
-    transforms run on the solid's bounding box grown by the reach (memory ∝ that box)."""
+    ``margin`` + 1 voxels of an empty one, beyond the box's border counting as empty as for the
+    surface net (the sweep reaches no deeper) — and (E, 3) of the empty voxels within ``fill`` +
+    ``margin`` of the solid (none when ``fill`` is 0). The distance transforms run on the
+    solid's bounding box grown by the reach (memory ∝ that box)."""
     found = np.argwhere(occupancy)
     if len(found) == 0:
         return np.zeros((0, 3), np.intp), np.zeros((0, 3), np.intp)
@@ -240,7 +245,9 @@ def candidate_voxels(occupancy: NDArray[np.bool_], cfg: FreeSpaceConfig) -> tupl
     lo = np.maximum(found.min(axis=0) - reach, 0)
     hi = np.minimum(found.max(axis=0) + reach + 1, occupancy.shape)
     crop = occupancy[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    inner = ndimage.distance_transform_edt(crop) <= cfg.deeper + cfg.margin + 1
+    # one empty layer around the crop: where it meets the box's border that is the outside; on
+    # its other sides the crop's own empty margin lies nearer, so nothing changes there
+    inner = ndimage.distance_transform_edt(np.pad(crop, 1))[1:-1, 1:-1, 1:-1] <= cfg.deeper + cfg.margin + 1
     solid = np.argwhere(crop & inner) + lo
     if cfg.fill <= 0:
         return solid, np.zeros((0, 3), np.intp)
@@ -308,17 +315,18 @@ def carve_free_space(
     out = occupancy.copy()
     out[tuple(solid[carve].T)] = False
     out[tuple(shell[fill].T)] = True
-    # pockets closed off from the outside (a wrong depth far behind the surface carves one, filling
-    # can close one over a hollow) are seen by no camera: solid, so that the mesh has no inner faces
-    pockets = ndimage.binary_fill_holes(out) & ~out if used else np.zeros_like(out)
-    out |= pockets
+    closed = pockets(out) if used else np.zeros_like(out)
+    out |= closed
     report = {
         "backend": backend,
         "references": used,
         "confident_share_median": round(float(np.median(confident_share)), 4) if confident_share else 0.0,
-        "voxels_carved": int(carve.sum()),
-        "voxels_filled": int(fill.sum()),
-        "void_voxels_closed": int(np.count_nonzero(pockets)),
+        "voxels_carved": int(np.count_nonzero(occupancy & ~out)),
+        "voxels_filled": int(np.count_nonzero(out & ~occupancy)),
+        "pocket_voxels_closed": {
+            "carved_here": int(np.count_nonzero(closed & occupancy)),
+            "hollow": int(np.count_nonzero(closed & ~occupancy)),
+        },
         "solid_tested": n,
         "solid_before": int(np.count_nonzero(occupancy)),
         "time_s": round(time.perf_counter() - t0, 3),

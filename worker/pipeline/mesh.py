@@ -6,7 +6,8 @@ Method (all steps vectorised over the whole grid; no Python loop over voxels):
 
 1. Clean-up: a morphological opening of radius ``opening`` removes the solid parts too narrow
    for it (colour carving's lumps of air; :func:`open_volume`), then solid components
-   (6-connected) smaller than ``min_component_fraction`` of the largest are dropped; the volume is then made *well-composed* (Latecki, "3D well-composed
+   (6-connected) smaller than ``min_component_fraction`` of the largest are dropped (before
+   and after the free-space carving of :mod:`worker.pipeline.freespace`); the volume is then made *well-composed* (Latecki, "3D well-composed
    pictures", 1997) by filling the fewest voxels that remove the critical configurations — two
    solid voxels (or two empty ones) that touch only along an edge or at a corner. A well-composed
    solid has a 2-manifold boundary, so the net below is a closed manifold.
@@ -600,6 +601,14 @@ def _skip_photometric(enabled: str, silhouette_carved: bool) -> str | None:
     if enabled == "auto" and silhouette_carved:
         return "auto: the volume was carved from silhouettes (a turntable set on a dark background)"
     return None
+
+
+def pockets(occupancy: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """(X, Y, Z) bool: the empty voxels of ``occupancy`` closed off from the outside (pockets).
+    Empty voxels connect through faces and the box's border counts as outside, as the surface net
+    sees them (it pads the grid with empty voxels); no camera sees into a pocket, and left empty
+    it gives the mesh an inner surface."""
+    return ndimage.binary_fill_holes(occupancy) & ~occupancy
 
 
 def _clean(occ: NDArray[np.bool_], cfg: MeshConfig, radius: int) -> tuple[NDArray[np.bool_], dict[str, Any]]:
