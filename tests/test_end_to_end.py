@@ -83,10 +83,12 @@ def test_cameras_match_the_truth(job: Path) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="carving's colour test keeps much of the air around the cube when no silhouette is available "
-    "and the 30 frames span 87° (measured with the box standing on the ground found: 31 % of the 64×45×41 "
-    "box stayed solid, vertices 0.10 m (median) and 0.26 m (80th percentile) off the cube/ground; before the "
-    "ground, with the box over all points: 91 %, median 0.7 m); issue 4 open",
+    reason="carving's colour test carves the cube itself: its 24 views span 87° and the texture changes at the "
+    "scale of the 4 cm voxel, so its footprints in views far apart differ in mean colour beyond the automatic "
+    "threshold (13.9 levels) and the cube's interior is 0.1 % solid after 11 sweeps, while the air hidden behind it "
+    "from every view stays (54 % solid): vertices 0.13 m (median) and 0.30 m (80th percentile) off the cube/ground, "
+    "none on its camera-facing sides; at a threshold of 40 the cube stays (89 % solid) but so does 78 % of the air "
+    "(session 9, /tmp analysis of this job); issue 4 open",
 )
 def test_mesh_lies_on_the_cube(job: Path) -> None:
     import trimesh
