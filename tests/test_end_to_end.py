@@ -83,9 +83,10 @@ def test_cameras_match_the_truth(job: Path) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="carving's colour test carves the cube itself: its 24 views span 87° and the texture changes at the "
-    "scale of the 4 cm voxel, so its footprints in views far apart differ in mean colour beyond the automatic "
-    "threshold (13.9 levels) and the cube's interior is 0.1 % solid after 11 sweeps, while the air hidden behind it "
+    reason="carving's colour test carves the cube itself: the texture changes at the scale of the 4 cm voxel, so "
+    "a surface voxel's footprints differ in mean colour between views beyond the automatic threshold (13.9 levels; "
+    "comparing only views within 30° of each other keeps no more of it) and the cube's interior is 0.1 % solid after 11 "
+    "sweeps, while the air hidden behind it "
     "from every view stays (54 % solid): vertices 0.13 m (median) and 0.30 m (80th percentile) off the cube/ground, "
     "none on its camera-facing sides; at a threshold of 40 the cube stays (89 % solid) but so does 78 % of the air "
     "(session 9, /tmp analysis of this job); issue 4 open",
