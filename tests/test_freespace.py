@@ -148,15 +148,17 @@ def test_mesh_stage_carves_free_space_unless_off_or_a_visual_hull(tmp_path: Path
     assert depth[centre] > 6
     cavity = np.linalg.norm(np.indices(occ.shape).T - np.array(centre), axis=-1).T <= 3
     np.savez(root / "carve" / "volume.npz", **(arrays | {"occupancy": (occ & ~cavity).astype(np.uint8)}))
-    off = MeshConfig(refine={"enabled": "off"}, freespace={"enabled": "off"})
-    report = mesh.run(root, root, off, lambda f, m: None)
-    assert report["freespace"] == {"skipped": "off"} and report["solid_voxels"] <= occ.sum() - cavity.sum()
+    off = mesh.run(root, root, MeshConfig(refine={"enabled": "off"}, freespace={"enabled": "off"}), lambda f, m: None)
+    assert off["freespace"] == {"skipped": "off"}
     wide = MeshConfig(refine={"enabled": "off"}, freespace={"partner_angles": [30.0]})  # its 12 views are 30° apart
-    none = mesh.run(root, root, MeshConfig(refine={"enabled": "off"}), lambda f, m: None)["freespace"]
-    assert none["references"] == 0 and none["voxels_filled"] == 0  # nothing seen: the volume as carved
-    on = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
-    assert on["references"] >= 2 and on["voxels_carved"] < 0.01 * on["solid_before"]  # exact: little to carve
-    assert on["pocket_voxels_closed"]["hollow"] >= cavity.sum()
+    none = mesh.run(root, root, MeshConfig(refine={"enabled": "off"}), lambda f, m: None)
+    assert none["freespace"]["references"] == 0 and none["freespace"]["voxels_filled"] == 0  # nothing seen
+    on = mesh.run(root, root, wide, lambda f, m: None)
+    free = on["freespace"]
+    assert free["references"] >= 2 and free["voxels_carved"] < 0.01 * free["solid_before"]  # exact: little to carve
+    assert free["pocket_voxels_closed"]["hollow"] >= cavity.sum()
+    # the cavity's inner surface (a sphere: Euler characteristic 2) is in the mesh unless free space was carved
+    assert off["topology"]["euler"] == none["topology"]["euler"] == on["topology"]["euler"] + 2
     np.savez(root / "carve" / "volume.npz", **arrays, silhouette_carved=np.bool_(True))
     hull = mesh.run(root, root, wide, lambda f, m: None)["freespace"]
     assert "silhouette" in hull["skipped"]

@@ -220,7 +220,7 @@ def sweep_depths(
             ncc = (_box(image * other, cfg.window) - mean_i * mean_o) / (std_i * std_o)
             total += np.where(inside, ncc, 0.0)
             count += inside
-        scored = (count >= min(2, len(partner_index))) & (depth > 0)  # a point behind the reference: none
+        scored = (count >= 2) & (depth > 0)  # a point behind the reference: none
         scores[k] = np.where(scored, total / np.maximum(count, 1.0), -2.0)
     best = np.argmax(scores, axis=0)
     peak = np.take_along_axis(scores, best[None], axis=0)[0]

@@ -667,7 +667,7 @@ def run(root: Path, out: Path, cfg: MeshConfig, progress: ProgressFn) -> dict[st
     occ, cleanup = _clean(carved, cfg, radius)
     t_free = time.perf_counter()
     free, free_report = freespace_step(root, carved, occ, world, cfg, volume.silhouette_carved, progress)
-    if free is not None:
+    if free is not None and free_report["references"]:  # no reference: the volume is unchanged
         occ, cleanup = _clean(free, cfg, radius)
     t_free = time.perf_counter() - t_free
     t1 = time.perf_counter()
