@@ -19,7 +19,7 @@ from tests.fixtures import write_images
 from worker.pipeline import carve
 from worker.pipeline.carving import shaders
 from worker.pipeline.carving.gl import MAX_GROUPS, GLCarver
-from worker.pipeline.carving.kernels_numpy import NumpyCarver, neighbour_bits, project, voxel_centres
+from worker.pipeline.carving.kernels_numpy import NumpyCarver, neighbour_bits, project, slice_voxels, voxel_centres
 from worker.pipeline.carving.sweep import KernelParams, run_sweeps, slice_plane
 from worker.pipeline.carving.views import CarveView, camera_table
 from worker.pipeline.carving.volume import Grid, grid_for_box
@@ -284,6 +284,67 @@ def test_dispatch_beyond_the_work_group_limit(scene: tuple[list, list, list]) ->
         assert np.isfinite(depth).any(axis=(1, 2)).all()  # every view sees the last block
         np.testing.assert_array_equal(depth, ref.d_start)
     finally:
+        gl.release()
+
+
+def test_compact_by_runs_along_z_lists_the_slice_surface(scene: tuple[list, list, list]) -> None:
+    """The run-wise compact (slices across x and y: runs of 32 voxels along z, which straddle
+    occupancy words when Z is no multiple of 32) and the voxel-wise one (across z) list exactly
+    the solid surface voxels of each slice of a random volume, each marked in the listed bits."""
+    images, views, _ = scene
+    grid = Grid(np.zeros(3), 0.1, (7, 6, 75))  # Z: two full runs and a short one per row
+    occ = (np.random.default_rng(3).random(grid.dims) < 0.8).astype(np.uint8)
+    occ[2:5, 2:4, 10:60] = 1  # an interior
+    gl = GLCarver(grid, views[:2], images[:2], KernelParams(), occupancy=occ)
+    ref = NumpyCarver(grid, views[:2], images[:2], KernelParams(), occupancy=occ)
+    try:
+        for axis in range(3):
+            for k in range(grid.dims[axis]):
+                gl.listed.clear()
+                gl._reset_work()
+                gl._bind()
+                gl._compact(axis, k)
+                work = np.frombuffer(gl.work.read(), dtype=np.uint32)
+                listed = np.flatnonzero(gl.unpack_listed())
+                got = np.sort(work[12 : 12 + work[9]])
+                want = np.sort(np.ravel_multi_index(ref.surface_voxels(slice_voxels(ref.occ, axis, k)).T, grid.dims))
+                np.testing.assert_array_equal(got, want)
+                np.testing.assert_array_equal(listed, want)
+                assert work[0] == -(-len(want) // shaders.LOCAL_SIZE)  # the dispatch command
+        assert 0 < int(ref.surface_voxels(np.argwhere(ref.occ)).shape[0]) < occ.sum()
+    finally:
+        gl.release()
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int) -> None:
+    """Sweeps to convergence with the colour test run only where a voxel's visibility signature
+    changed: the GPU and the reference store the same signatures and carve, slice by slice, what
+    testing every surface voxel carves; every sweep after the first passes some over, the last
+    (which carves nothing) most."""
+    images, views, _ = sphere_scene(6, size=(100, 75), focal=130.0)
+    grid = grid_for_box((-0.8, -0.7, -0.6), (0.8, 0.7, 0.6), 14)
+    params = KernelParams(colour_threshold=60.0)
+    every = GLCarver(grid, views, images, replace(params, skip_unchanged=False))
+    gl = GLCarver(grid, views, images, params)
+    ref = NumpyCarver(grid, views, images, params)
+    try:
+        logs = [run_sweeps(b, axis, 30, True).report() for b in (every, gl, ref)]
+        assert all(log["converged"] for log in logs)
+        assert logs[0]["carved_per_sweep"] == logs[1]["carved_per_sweep"] == logs[2]["carved_per_sweep"]
+        assert logs[0]["evaluated_per_sweep"] == logs[0]["tested_per_sweep"]
+        assert logs[1]["evaluated_per_sweep"] == logs[2]["evaluated_per_sweep"]
+        np.testing.assert_array_equal(every.occupancy(), gl.occupancy())
+        np.testing.assert_array_equal(gl.occupancy(), ref.occupancy())
+        np.testing.assert_array_equal(gl.signatures(), ref.sig)
+        assert not every.signatures().any()  # nothing stored without the skip
+        tested, evaluated = logs[1]["tested_per_sweep"], logs[1]["evaluated_per_sweep"]
+        assert evaluated[0] == tested[0]  # nothing known yet
+        assert all(e < t for e, t in zip(evaluated[1:], tested[1:], strict=True)), (tested, evaluated)
+        assert evaluated[-1] < 0.5 * tested[-1], (tested, evaluated)  # the sweep that carves nothing
+        assert len(tested) >= 4 and sum(logs[1]["carved_per_sweep"]) > 0.3 * grid.count
+    finally:
+        every.release()
         gl.release()
 
 

@@ -129,6 +129,8 @@ class GLCarver:
                 "splat_range",
                 "splat_list",
                 "compact",
+                "compact_rows",
+                "screen",
                 "test",
                 "apply",
                 "finish",
@@ -136,7 +138,7 @@ class GLCarver:
                 "debug_hist",
             )
         }
-        self.work = self.ctx.buffer(reserve=4 * (8 + 2 * self.list_capacity))
+        self.work = self.ctx.buffer(reserve=4 * (12 + 3 * self.list_capacity))
         self._reset_work()
         occ = np.ones(grid.dims, dtype=np.uint8) if occupancy is None else occupancy
         self.occ = self.ctx.buffer(pack_bits(occ))
@@ -144,6 +146,8 @@ class GLCarver:
         self.flags.clear()
         self.listed = self.ctx.buffer(reserve=len(pack_bits(occ)))
         self.listed.clear()
+        self.sig = self.ctx.buffer(reserve=8 * grid.count)
+        self.sig.clear()
         depth_bytes = self.V * self.H * self.W * 4
         self.d_start = self.ctx.buffer(reserve=depth_bytes)
         self.d_inc = self.ctx.buffer(reserve=depth_bytes)
@@ -151,7 +155,7 @@ class GLCarver:
         self.d_start.write(self.inf_depth)
         self.cams = self.ctx.buffer(camera_table(views).tobytes())
         self.img = self.ctx.buffer(pack_images(images))
-        self.counts = self.ctx.buffer(reserve=8 * max(grid.dims) + 8)
+        self.counts = self.ctx.buffer(reserve=12 * max(grid.dims) + 12)
         for prog in self.programs.values():
             self._common(prog)
 
@@ -179,6 +183,7 @@ class GLCarver:
             "min_views": self.params.min_views,
             "min_pixels": self.params.min_footprint_pixels,
             "sat": self.params.saturation_level,
+            "skip": int(self.params.skip_unchanged),
         }
         for name, value in values.items():
             _set(prog, name, value)
@@ -193,10 +198,11 @@ class GLCarver:
         self.counts.bind_to_storage_buffer(5)
         self.img.bind_to_storage_buffer(7)
         self.work.bind_to_storage_buffer(8)
+        self.sig.bind_to_storage_buffer(9)
 
     def _reset_work(self) -> None:
-        """Empty both work lists; their dispatch commands to (0, 1, 1)."""
-        self.work.write(np.array([0, 1, 1, 0, 1, 1, 0, 0], dtype=np.uint32).tobytes())
+        """Empty the three work lists; their dispatch commands to (0, 1, 1)."""
+        self.work.write(np.array([0, 1, 1] * 3 + [0] * 3, dtype=np.uint32).tobytes())
 
     # -- enumerations ---------------------------------------------------------------------
 
@@ -229,6 +235,29 @@ class GLCarver:
             _set(prog, name, value)
         return self.grid.dims[b] * self.grid.dims[c]
 
+    def _rows_range(self, prog: moderngl.ComputeShader, axis: int, k: int) -> int:
+        """Enumerate slice ``k`` across x or y (``axis`` 0 or 1) by runs of 32 voxels along z
+        (the ``compact_rows`` kernel)."""
+        b = 1 - axis
+        base = [0, 0, 0]
+        base[axis] = k
+        chunks = -(-self.grid.dims[2] // 32)
+        _set(prog, "base", tuple(base))
+        _set(prog, "step_p", tuple(np.eye(3, dtype=int)[b]))
+        _set(prog, "nchunks", chunks)
+        return self.grid.dims[b] * chunks
+
+    def _compact(self, axis: int, k: int) -> None:
+        """List A ← the solid surface voxels of slice ``k`` (by runs along z unless the slice
+        is across z)."""
+        if axis == 2:
+            prog = self.programs["compact"]
+            dispatch(prog, self._slice_range(prog, axis, k))
+        else:
+            prog = self.programs["compact_rows"]
+            dispatch(prog, self._rows_range(prog, axis, k))
+        self.ctx.memory_barrier()
+
     # -- the backend ----------------------------------------------------------------------
 
     def render_start_depth(self) -> None:
@@ -238,10 +267,11 @@ class GLCarver:
         dispatch(prog, self._grid_range(prog))
         self.ctx.memory_barrier()
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """Per slice: compact (list A ← the solid surface voxels) → test (over A, indirect) →
-        apply (over A: carve, list B ← the slice's surface left) → finish (count, empty A) →
-        splat (over B, indirect), a memory barrier after each."""
+    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """Per slice: compact (list A ← the solid surface voxels) → screen (over A, indirect:
+        list C ← those whose signature changed, or all) → test (over C, indirect) → apply (over
+        A: carve, list B ← the slice's surface left) → finish (counts, empty A and C) → splat
+        (over B, indirect), a memory barrier after each."""
         n = self.grid.dims[axis]
         self.d_inc.write(self.inf_depth)
         self.counts.clear()
@@ -249,18 +279,21 @@ class GLCarver:
         self.listed.clear()
         self._reset_work()
         self._bind()
-        compact, test, apply = self.programs["compact"], self.programs["test"], self.programs["apply"]
+        screen, test, apply = self.programs["screen"], self.programs["test"], self.programs["apply"]
         finish, splat = self.programs["finish"], self.programs["splat_list"]
-        _set(test, "axis", axis)
-        _set(test, "dir", direction)
+        for prog in (screen, test):
+            _set(prog, "axis", axis)
+            _set(prog, "dir", direction)
         _set(apply, "axis", axis)
         for pos, k in enumerate(slice_order(n, direction)):
             _set(test, "slot", pos)
             _set(finish, "slot", pos)
-            _set(test, "plane", float(slice_plane(self.grid, axis, k)))
-            dispatch(compact, self._slice_range(compact, axis, k))
+            for prog in (screen, test):
+                _set(prog, "plane", float(slice_plane(self.grid, axis, k)))
+            self._compact(axis, k)
+            screen.run_indirect(self.work, 0)
             self.ctx.memory_barrier()
-            test.run_indirect(self.work, 0)
+            test.run_indirect(self.work, 24)
             self.ctx.memory_barrier()
             apply.run_indirect(self.work, 0)
             self.ctx.memory_barrier()
@@ -268,9 +301,9 @@ class GLCarver:
             self.ctx.memory_barrier()
             splat.run_indirect(self.work, 12)
             self.ctx.memory_barrier()
-        counts = np.frombuffer(self.counts.read(size=8 * n), dtype=np.uint32).reshape(n, 2).astype(np.int64)
+        counts = np.frombuffer(self.counts.read(size=12 * n), dtype=np.uint32).reshape(n, 3).astype(np.int64)
         self.d_start, self.d_inc = self.d_inc, self.d_start
-        return counts[:, 0], counts[:, 1]
+        return counts[:, 0], counts[:, 2], counts[:, 1]
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull pre-carve (the per-voxel test of :meth:`NumpyCarver.silhouette_carve
@@ -329,6 +362,15 @@ class GLCarver:
         self.d_start.write(np.ascontiguousarray(start, dtype=np.float32).tobytes())
         self.d_inc.write(np.ascontiguousarray(inc, dtype=np.float32).tobytes())
 
+    def unpack_listed(self) -> NDArray[np.uint8]:
+        """(X, Y, Z) uint8 copy of the listed bits (the voxels put in a work list this sweep)."""
+        return unpack_bits(self.listed.read(), self.grid.dims)
+
+    def signatures(self) -> NDArray[np.uint32]:
+        """(X, Y, Z, 2) uint32 copy of the signatures stored at the voxels' last tests (0, 0:
+        never tested)."""
+        return np.frombuffer(self.sig.read(), dtype=np.uint32).reshape(*self.grid.dims, 2).copy()
+
     def project_grid(self) -> NDArray[np.float32]:
         """(X·Y·Z, V, 4) float32 ``(u, v, z, ok)`` of every voxel centre in every view."""
         prog = self.programs["debug_project"]
@@ -362,19 +404,24 @@ class GLCarver:
         return result
 
     def slice_decisions(self, axis: int, k: int, direction: int) -> NDArray[np.uint8]:
-        """Run the test kernel on slice ``k`` without carving; returns the carve flags (X, Y, Z)."""
+        """Run the test kernel on every surface voxel of slice ``k`` without carving (no
+        signature read or stored); returns the carve flags (X, Y, Z)."""
         self.flags.clear()
         self.counts.clear()
         self._reset_work()
         self._bind()
-        compact, test = self.programs["compact"], self.programs["test"]
-        _set(test, "axis", axis)
-        _set(test, "dir", direction)
+        screen, test = self.programs["screen"], self.programs["test"]
         _set(test, "slot", 0)
-        _set(test, "plane", float(slice_plane(self.grid, axis, k)))
-        dispatch(compact, self._slice_range(compact, axis, k))
+        _set(screen, "skip", 0)
+        for prog in (screen, test):
+            _set(prog, "axis", axis)
+            _set(prog, "dir", direction)
+            _set(prog, "plane", float(slice_plane(self.grid, axis, k)))
+        self._compact(axis, k)
+        screen.run_indirect(self.work, 0)
         self.ctx.memory_barrier()
-        test.run_indirect(self.work, 0)
+        _set(screen, "skip", int(self.params.skip_unchanged))
+        test.run_indirect(self.work, 24)
         self.ctx.memory_barrier()
         flags = unpack_bits(self.flags.read(), self.grid.dims)
         self.flags.clear()
@@ -393,6 +440,7 @@ class GLCarver:
             self.img,
             self.counts,
             self.work,
+            self.sig,
         ):
             obj.release()
         for prog in self.programs.values():

@@ -47,12 +47,20 @@ Kernels (per view ``v`` with float32 camera row ``cams[v]``, see
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.carving.sweep import MAX_FOOTPRINT, KernelParams, slice_order, slice_plane
+from worker.pipeline.carving.sweep import (
+    MAX_FOOTPRINT,
+    SIGNATURE_MULTIPLIERS,
+    SIGNATURE_SEEDS,
+    KernelParams,
+    slice_order,
+    slice_plane,
+)
 from worker.pipeline.carving.views import CarveView, camera_table
 from worker.pipeline.carving.volume import Grid
 
@@ -147,6 +155,53 @@ def slice_voxels(occ: NDArray[np.bool_], axis: int, k: int) -> NDArray[np.int64]
     return np.insert(ijk, axis, k, axis=1).astype(np.int64)
 
 
+@dataclass(frozen=True)
+class Footprints:
+    """The sampled footprints of the voxels a view sees (the shaders' ``footprint``): ``idx``
+    (M,) the seeing voxels' rows among those asked about; per seeing voxel the pixel range
+    ``x0 … x1``, ``y0 … y1`` (M,) int64 sampled with strides ``sx``, ``sy`` (M,), and the depth
+    ``zlim`` (M,) float32 below which a pixel is occluded."""
+
+    idx: NDArray[np.int64]
+    x0: NDArray[np.int64]
+    x1: NDArray[np.int64]
+    y0: NDArray[np.int64]
+    y1: NDArray[np.int64]
+    sx: NDArray[np.int64]
+    sy: NDArray[np.int64]
+    zlim: NDArray[np.float32]
+
+    def visible_samples(
+        self, depth: NDArray[np.float32]
+    ) -> Iterator[tuple[int, NDArray[np.bool_], NDArray[np.int64], NDArray[np.int64]]]:
+        """For each footprint sample ``j = 8 jy + jx`` in the shaders' order: ``(j, m, y, x)``
+        with ``m`` (M,) the footprints whose sample is inside their range and not occluded in
+        ``depth`` (H, W) and ``y``, ``x`` (M,) its pixel; samples that no footprint has are left out."""
+        for jy in range(MAX_FOOTPRINT):
+            y = self.y0 + jy * self.sy
+            for jx in range(MAX_FOOTPRINT):
+                x = self.x0 + jx * self.sx
+                m = (y <= self.y1) & (x <= self.x1)
+                m[m] &= depth[y[m], x[m]] >= self.zlim[m]
+                if m.any():
+                    yield jy * MAX_FOOTPRINT + jx, m, y, x
+
+
+def mix_signature(h: NDArray[np.uint32], masks: NDArray[np.uint32]) -> NDArray[np.uint32]:
+    """One view's step of the signature chains: ``h`` (N, 2) uint32 with that view's masks
+    (N, 2) uint32 (bits 0–31, 32–63) mixed in (the shaders' ``signature``); a new array."""
+    m0, m1, m2, m3 = (np.uint32(x) for x in SIGNATURE_MULTIPLIERS)
+    a = (h[:, 0] ^ masks[:, 0]) * m0
+    a ^= a >> np.uint32(15)
+    a = (a ^ masks[:, 1]) * m1
+    a ^= a >> np.uint32(13)
+    b = (h[:, 1] ^ masks[:, 1]) * m2
+    b ^= b >> np.uint32(16)
+    b = (b ^ masks[:, 0]) * m3
+    b ^= b >> np.uint32(15)
+    return np.stack([a, b], axis=1)
+
+
 class NumpyCarver:
     """The reference backend: the kernels above over an occupancy held in a NumPy array."""
 
@@ -167,6 +222,8 @@ class NumpyCarver:
         self.occ = np.ones(grid.dims, dtype=bool) if occupancy is None else occupancy.astype(bool).copy()
         self.d_start = np.full((self.V, self.H, self.W), INF, dtype=F32)
         self.d_inc = self.d_start.copy()
+        self.sig = np.zeros((*grid.dims, 2), dtype=np.uint32)
+        """(X, Y, Z, 2) the signature stored at each voxel's last test (0, 0: never tested)."""
 
     # -- kernels --------------------------------------------------------------------------
 
@@ -191,6 +248,50 @@ class NumpyCarver:
                     m = (y <= y1) & (x <= x1)
                     np.minimum.at(flat, y[m] * self.W + x[m], z[m])
 
+    def footprints(
+        self, v: int, X: NDArray[np.float32], nb6: NDArray[np.int64], depth: NDArray[np.float32]
+    ) -> Footprints:
+        """The sampled footprints in view ``v`` of the surface voxels at ``X`` (N, 3) with
+        neighbour bits ``nb6`` (N,) that it sees, with the occlusion test against ``depth`` (H, W)."""
+        cam = self.cams[v]
+        u, w, z, ok = project(cam, X, self.k["near"])
+        ok &= faces_open(cam, X, nb6, self.k["halfs"])
+        px, py = centre_pixel(u), centre_pixel(w)
+        ok &= (px >= 0) & (py >= 0) & (px < self.W) & (py < self.H)
+        zlim = z - self.k["dtol"]
+        ok[ok] &= depth[py[ok], px[ok]] >= zlim[ok]
+        idx = np.flatnonzero(ok)
+        u, w, z, zlim = u[idx], w[idx], z[idx], zlim[idx]
+        h = self.k["kfoot"] * cam[12] / z
+        x0, x1 = pixel_range(u, h, self.W)
+        y0, y1 = pixel_range(w, h, self.H)
+        sx = (x1 - x0 + MAX_FOOTPRINT) // MAX_FOOTPRINT
+        sy = (y1 - y0 + MAX_FOOTPRINT) // MAX_FOOTPRINT
+        return Footprints(idx, x0, x1, y0, y1, sx, sy, zlim)
+
+    def view_masks(
+        self, v: int, X: NDArray[np.float32], nb6: NDArray[np.int64], depth: NDArray[np.float32]
+    ) -> NDArray[np.uint32]:
+        """(N, 2) uint32: the footprint samples of each voxel (as in :meth:`footprints`) that
+        view ``v`` sees, as bits ``8 jy + jx`` of 64 (0 where it does not see the voxel)."""
+        out = np.zeros((len(X), 2), dtype=np.uint32)
+        fp = self.footprints(v, X, nb6, depth)
+        for j, m, _y, _x in fp.visible_samples(depth):
+            out[fp.idx[m], j // 32] |= np.uint32(1 << (j % 32))
+        return out
+
+    def signatures(self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32) -> NDArray[np.uint32]:
+        """(N, 2) uint32 visibility signatures of the surface voxels ``ijk`` of the slice at
+        ``plane`` during a sweep (:mod:`~worker.pipeline.carving.sweep`; word 0 odd)."""
+        X = voxel_centres(self.grid, ijk)
+        nb6 = neighbour_bits(self.occ, ijk)
+        h = np.tile(np.array(SIGNATURE_SEEDS, dtype=np.uint32), (len(ijk), 1))
+        for v in range(self.V):
+            depth = self.d_inc[v] if self.swept_side(v, axis, direction, plane) else self.d_start[v]
+            h = mix_signature(h, self.view_masks(v, X, nb6, depth))
+        h[:, 0] |= np.uint32(1)
+        return h
+
     def view_histograms(
         self, v: int, X: NDArray[np.float32], nb6: NDArray[np.int64], depth: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64], NDArray[np.int64]]:
@@ -206,21 +307,10 @@ class NumpyCarver:
         mean = np.zeros((n, 3), dtype=F32)
         count = np.zeros(n, dtype=np.int64)
         clip = np.zeros(n, dtype=np.int64)
-        u, w, z, ok = project(cam, X, self.k["near"])
-        ok &= faces_open(cam, X, nb6, self.k["halfs"])
-        px, py = centre_pixel(u), centre_pixel(w)
-        ok &= (px >= 0) & (py >= 0) & (px < self.W) & (py < self.H)
-        zlim = z - self.k["dtol"]
-        ok[ok] &= depth[py[ok], px[ok]] >= zlim[ok]
-        idx = np.flatnonzero(ok)
+        fp = self.footprints(v, X, nb6, depth)
+        idx = fp.idx
         if len(idx) == 0:
             return hist, mean, count, clip
-        u, w, z, zlim = u[idx], w[idx], z[idx], zlim[idx]
-        h = self.k["kfoot"] * cam[12] / z
-        x0, x1 = pixel_range(u, h, self.W)
-        y0, y1 = pixel_range(w, h, self.H)
-        sx = (x1 - x0 + MAX_FOOTPRINT) // MAX_FOOTPRINT
-        sy = (y1 - y0 + MAX_FOOTPRINT) // MAX_FOOTPRINT
         gain = cam[19:22]
         nbf = F32(nb)
         sub = hist[idx]
@@ -230,25 +320,18 @@ class NumpyCarver:
         sat = self.params.saturation_level
         rows = np.arange(len(idx))
         image = self.images[v]
-        for jy in range(MAX_FOOTPRINT):
-            y = y0 + jy * sy
-            for jx in range(MAX_FOOTPRINT):
-                x = x0 + jx * sx
-                m = (y <= y1) & (x <= x1)
-                m[m] &= depth[y[m], x[m]] >= zlim[m]
-                if not m.any():
-                    continue
-                r = rows[m]
-                pix = image[y[m], x[m]]
-                for ch in range(3):
-                    col = np.minimum(pix[:, ch].astype(F32) * INV255 * gain[ch], F32(1.0))
-                    csum[r, ch] += col
-                    if sat <= 255:
-                        bits[r] |= ((pix[:, ch] >= sat) | (col >= F32(1.0))).astype(np.int64) << ch
-                    pos = np.clip(col * nbf - F32(0.5), F32(0.0), nbf - F32(1.0))
-                    for b in range(nb):
-                        sub[r, ch * nb + b] += np.maximum(F32(0.0), F32(1.0) - np.abs(pos - F32(b)))
-                cnt[r] += 1
+        for _j, m, y, x in fp.visible_samples(depth):
+            r = rows[m]
+            pix = image[y[m], x[m]]
+            for ch in range(3):
+                col = np.minimum(pix[:, ch].astype(F32) * INV255 * gain[ch], F32(1.0))
+                csum[r, ch] += col
+                if sat <= 255:
+                    bits[r] |= ((pix[:, ch] >= sat) | (col >= F32(1.0))).astype(np.int64) << ch
+                pos = np.clip(col * nbf - F32(0.5), F32(0.0), nbf - F32(1.0))
+                for b in range(nb):
+                    sub[r, ch * nb + b] += np.maximum(F32(0.0), F32(1.0) - np.abs(pos - F32(b)))
+            cnt[r] += 1
         hist[idx] = normalise(sub)
         mean[idx] = csum / np.maximum(cnt, 1).astype(F32)[:, None]
         count[idx] = cnt
@@ -294,22 +377,30 @@ class NumpyCarver:
         ijk = np.argwhere(self.occ).astype(np.int64)
         self.splat(self.d_start, self.surface_voxels(ijk))
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
         n = self.grid.dims[axis]
         tested = np.zeros(n, dtype=np.int64)
+        evaluated = np.zeros(n, dtype=np.int64)
         carved = np.zeros(n, dtype=np.int64)
         self.d_inc = np.full((self.V, self.H, self.W), INF, dtype=F32)
         for pos, k in enumerate(slice_order(n, direction)):
             ijk = self.surface_voxels(slice_voxels(self.occ, axis, k))
             tested[pos] = len(ijk)
             if len(ijk):
-                keep = self.test_voxels(ijk, axis, direction, slice_plane(self.grid, axis, k))
-                gone = ijk[~keep]
+                plane = slice_plane(self.grid, axis, k)
+                if self.params.skip_unchanged:  # test only where the signature changed
+                    h = self.signatures(ijk, axis, direction, plane)
+                    i, j, w = ijk[:, 0], ijk[:, 1], ijk[:, 2]
+                    changed = np.any(self.sig[i, j, w] != h, axis=1)
+                    self.sig[i[changed], j[changed], w[changed]] = h[changed]
+                    ijk = ijk[changed]
+                evaluated[pos] = len(ijk)
+                gone = ijk[~self.test_voxels(ijk, axis, direction, plane)] if len(ijk) else ijk
                 self.occ[gone[:, 0], gone[:, 1], gone[:, 2]] = False
                 carved[pos] = len(gone)
             self.splat(self.d_inc, self.surface_voxels(slice_voxels(self.occ, axis, k)))
         self.d_start = self.d_inc
-        return tested, carved
+        return tested, evaluated, carved
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull: carve every voxel whose centre projects inside some view's image but

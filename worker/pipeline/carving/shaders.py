@@ -22,7 +22,7 @@ than masking all ``V(V − 1)/2`` pairs.
 
 from __future__ import annotations
 
-from worker.pipeline.carving.sweep import MAX_FOOTPRINT
+from worker.pipeline.carving.sweep import MAX_FOOTPRINT, SIGNATURE_MULTIPLIERS, SIGNATURE_SEEDS
 
 LOCAL_SIZE = 64
 
@@ -46,15 +46,20 @@ layout(std430, binding = 5) buffer Counts { uint counts[]; };
 layout(std430, binding = 6) buffer Out { float outv[]; };
 layout(std430, binding = 7) readonly buffer Img { uint img[]; };
 layout(std430, binding = 8) buffer Work { uint work[]; };
+layout(std430, binding = 9) buffer Sig { uint sig[]; };
 
-// the work buffer: two indirect dispatch commands (x, y, z), the two list lengths, the lists
+// the work buffer: three indirect dispatch commands (x, y, z), the three list lengths, the lists
+// (A: the slice's solid surface voxels; B: its surface after carving; C: those of A to test)
 #define LOCAL @LOCAL@
 #define WORK_CMD_A 0
 #define WORK_CMD_B 3
-#define WORK_NA 6
-#define WORK_NB 7
-#define WORK_LIST_A 8
-#define WORK_LIST_B (8 + @LISTCAP@)
+#define WORK_CMD_C 6
+#define WORK_NA 9
+#define WORK_NB 10
+#define WORK_NC 11
+#define WORK_LIST_A 12
+#define WORK_LIST_B (12 + @LISTCAP@)
+#define WORK_LIST_C (12 + 2 * @LISTCAP@)
 
 uniform ivec3 dims;
 uniform vec3 origin;
@@ -235,6 +240,62 @@ void main() {
 }
 """
 
+_COMPACT_ROWS = """
+uniform int nchunks;
+
+// the occupancy bits of the voxels n .. n + 31 in memory order (bit b: voxel n + b; 0 past the end)
+uint run_bits(uint n) {
+    uint nwords = (uint(dims.x * dims.y * dims.z) + 31u) >> 5;
+    uint w = n >> 5;
+    uint s = n & 31u;
+    uint lo = w < nwords ? occ[w] : 0u;
+    if (s == 0u) return lo;
+    uint hi = w + 1u < nwords ? occ[w + 1u] : 0u;
+    return (lo >> s) | (hi << (32u - s));
+}
+
+// the bits of the run of the row through c along z (the same z range as c's run; 0 outside the grid)
+uint row_bits(ivec3 c, uint valid) {
+    if (any(lessThan(c, ivec3(0))) || any(greaterThanEqual(c, dims))) return 0u;
+    return run_bits(vindex(c)) & valid;
+}
+
+// compact (the same list A) for a slice across x or y, one invocation per run of up to 32
+// voxels along z, which lie in consecutive bits: the surface is found with bit operations on
+// the run and its four neighbour rows, and the run's surface voxels are appended together
+void main() {
+    if (gl_GlobalInvocationID.x + offset == 0u) { work[WORK_NB] = 0u; work[WORK_CMD_B] = 0u; }
+    uint n = gl_GlobalInvocationID.x + offset;
+    if (n >= total) return;
+    ivec3 c = base + step_p * (int(n) / nchunks);
+    c.z = (int(n) % nchunks) * 32;
+    int len = min(32, dims.z - c.z);
+    uint valid = len == 32 ? 0xFFFFFFFFu : (1u << uint(len)) - 1u;
+    uint i0 = vindex(c);
+    uint s = run_bits(i0) & valid;
+    if (s == 0u) return;
+    uint zm = (s << 1) | (occupied(c - ivec3(0, 0, 1)) ? 1u : 0u);
+    uint zp = (s >> 1) | (occupied(c + ivec3(0, 0, len)) ? 1u << uint(len - 1) : 0u);
+    uint inner = zm & zp;
+    inner &= row_bits(c + ivec3(1, 0, 0), valid) & row_bits(c - ivec3(1, 0, 0), valid);
+    inner &= row_bits(c + ivec3(0, 1, 0), valid) & row_bits(c - ivec3(0, 1, 0), valid);
+    uint surf = s & ~inner;
+    if (surf == 0u) return;
+    uint cnt = uint(bitCount(surf));
+    uint w = i0 >> 5, sh = i0 & 31u;
+    atomicOr(listed[w], surf << sh);
+    if (sh != 0u && (surf >> (32u - sh)) != 0u) atomicOr(listed[w + 1u], surf >> (32u - sh));
+    uint at = atomicAdd(work[WORK_NA], cnt);
+    uint k = at;
+    while (surf != 0u) {
+        work[WORK_LIST_A + k] = i0 + uint(findLSB(surf));
+        k += 1u;
+        surf &= surf - 1u;
+    }
+    atomicMax(work[WORK_CMD_A], (at + cnt - 1u + uint(LOCAL)) / uint(LOCAL));
+}
+"""
+
 _APPLY = """
 uniform int axis;
 
@@ -278,12 +339,16 @@ void main() {
 _FINISH = """
 uniform int slot;
 
-// after a slice: its count of tested voxels; list A emptied (one work group, one invocation)
+// after a slice: its counts of surface voxels and of those tested; lists A and C emptied (one
+// work group, one invocation)
 void main() {
     if (gl_LocalInvocationIndex != 0u) return;
-    counts[2 * slot] = work[WORK_NA];
+    counts[3 * slot] = work[WORK_NA];
+    counts[3 * slot + 2] = work[WORK_NC];
     work[WORK_NA] = 0u;
     work[WORK_CMD_A] = 0u;
+    work[WORK_NC] = 0u;
+    work[WORK_CMD_C] = 0u;
 }
 """
 
@@ -305,6 +370,30 @@ bool use_inc(int v) {
     return s < 0.0;
 }
 
+// the footprint of the voxel at X in view v: false when the view cannot see the voxel (face
+// test, behind the camera, centre pixel outside the image or occluded); else the sampled pixel
+// range (x0..x1 by sx, y0..y1 by sy) and the depth below which a pixel is occluded
+bool footprint(int v, vec3 X, uint nb6, bool inc, out ivec4 box, out ivec2 stride, out float zlim) {
+    box = ivec4(0, -1, 0, -1);
+    stride = ivec2(1);
+    zlim = 0.0;
+    if (!faces_open(v, X, nb6)) return false;
+    vec2 uv; float z;
+    if (!project(v, X, uv, z)) return false;
+    int px = centre_pixel(uv.x), py = centre_pixel(uv.y);
+    if (px < 0 || py < 0 || px >= W || py >= H) return false;
+    precise float zl = z - dtol;
+    zlim = zl;
+    if (depth_at(inc, uint(v) * uint(W * H) + uint(py * W + px)) < zl) return false;
+    precise float hs = kfoot * cam(v, 12) / z;
+    int x0, x1, y0, y1;
+    pixel_range(uv.x, hs, W, x0, x1);
+    pixel_range(uv.y, hs, H, y0, y1);
+    box = ivec4(x0, x1, y0, y1);
+    stride = ivec2((x1 - x0 + MAXF) / MAXF, (y1 - y0 + MAXF) / MAXF);
+    return true;
+}
+
 // footprint histogram of the voxel at X in view v (not normalised), its mean colour (BGR,
 // 0-1) and its clipped channels (bit ch: a pixel's byte >= sat, or 1 after the gain; sat 256:
 // never); the pixel count, 0 unseen
@@ -312,20 +401,10 @@ int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 
     for (int b = 0; b < NH; ++b) h[b] = 0.0;
     mean = vec3(0.0);
     clip = 0u;
-    if (!faces_open(v, X, nb6)) return 0;
-    vec2 uv; float z;
-    if (!project(v, X, uv, z)) return 0;
-    int px = centre_pixel(uv.x), py = centre_pixel(uv.y);
-    if (px < 0 || py < 0 || px >= W || py >= H) return 0;
-    precise float zlim = z - dtol;
+    ivec4 box; ivec2 st; float zlim;
+    if (!footprint(v, X, nb6, inc, box, st, zlim)) return 0;
+    int x0 = box.x, x1 = box.y, y0 = box.z, y1 = box.w, sx = st.x, sy = st.y;
     uint base_px = uint(v) * uint(W * H);
-    if (depth_at(inc, base_px + uint(py * W + px)) < zlim) return 0;
-    precise float hs = kfoot * cam(v, 12) / z;
-    int x0, x1, y0, y1;
-    pixel_range(uv.x, hs, W, x0, x1);
-    pixel_range(uv.y, hs, H, y0, y1);
-    int sx = (x1 - x0 + MAXF) / MAXF;
-    int sy = (y1 - y0 + MAXF) / MAXF;
     int cnt = 0;
     float nbf = float(NB);
     precise vec3 csum = vec3(0.0);
@@ -365,6 +444,42 @@ int view_histogram(int v, vec3 X, uint nb6, bool inc, out float h[NH], out vec3 
     return cnt;
 }
 
+// the sampled footprint pixels of the voxel at X that view v sees, as bits (sample row jy,
+// column jx: bit 8 jy + jx of the 64), 0 when the view does not see the voxel: with the
+// footprint's position, fixed for a voxel and view, they decide its histogram and mean colour
+uvec2 view_mask(int v, vec3 X, uint nb6, bool inc) {
+    ivec4 box; ivec2 st; float zlim;
+    uvec2 m = uvec2(0u);
+    if (!footprint(v, X, nb6, inc, box, st, zlim)) return m;
+    uint base_px = uint(v) * uint(W * H);
+    int jy = 0;
+    for (int y = box.z; y <= box.w; y += st.y) {
+        int jx = 0;
+        for (int x = box.x; x <= box.y; x += st.x) {
+            if (!(depth_at(inc, base_px + uint(y * W + x)) < zlim)) {
+                int bit = jy * MAXF + jx;
+                if (bit < 32) m.x |= 1u << uint(bit); else m.y |= 1u << uint(bit - 32);
+            }
+            jx += 1;
+        }
+        jy += 1;
+    }
+    return m;
+}
+
+// the 64-bit signature of what the views see of the voxel: their masks, in view order, through
+// two multiply-xorshift chains (each step a bijection, so one view's change always changes it)
+uvec2 signature(vec3 X, uint nb6) {
+    uvec2 h = uvec2(SIG_SEED_0, SIG_SEED_1);
+    for (int v = 0; v < NV; ++v) {
+        uvec2 m = view_mask(v, X, nb6, use_inc(v));
+        h.x = (h.x ^ m.x) * SIG_MUL_0; h.x ^= h.x >> 15; h.x = (h.x ^ m.y) * SIG_MUL_1; h.x ^= h.x >> 13;
+        h.y = (h.y ^ m.y) * SIG_MUL_2; h.y ^= h.y >> 16; h.y = (h.y ^ m.x) * SIG_MUL_3; h.y ^= h.y >> 15;
+    }
+    h.x |= 1u;  // 0: never tested
+    return h;
+}
+
 void normalise(inout float h[NH]) {
     precise float m = 0.0;
     for (int b = 0; b < NH; ++b) m = m + h[b];
@@ -393,11 +508,11 @@ uniform float cslope;
 uniform int min_views;
 uniform int slot;
 
-// over list A (indirect dispatch): the surface voxels of the slice
+// over list C (indirect dispatch): the surface voxels of the slice to test
 void main() {
     uint id = gl_GlobalInvocationID.x;
-    if (id >= work[WORK_NA]) return;
-    ivec3 c = voxel_of(work[WORK_LIST_A + id]);
+    if (id >= work[WORK_NC]) return;
+    ivec3 c = voxel_of(work[WORK_LIST_C + id]);
     uint nb6 = neighbours(c);
     vec3 X = centre(c);
     // the seeing views' normalised histograms and mean colours, packed in view order (n of them)
@@ -457,7 +572,31 @@ void main() {
     if (float(good) >= lim) return;
     uint i = vindex(c);
     atomicOr(flags[i >> 5], 1u << (i & 31u));
-    atomicAdd(counts[2 * slot + 1], 1u);
+    atomicAdd(counts[3 * slot + 1], 1u);
+}
+"""
+
+_SCREEN = """
+uniform int skip;
+
+// over list A (indirect dispatch): list C <- the voxels to test. With skip, a voxel whose
+// signature equals the one stored at its last test is passed over (the same inputs give the
+// same verdict: kept, as it is still solid); the others get their new signature stored. Without
+// skip, all of list A, and no signature written.
+void main() {
+    uint id = gl_GlobalInvocationID.x;
+    if (id >= work[WORK_NA]) return;
+    uint i = work[WORK_LIST_A + id];
+    if (skip != 0) {
+        ivec3 c = voxel_of(i);
+        uvec2 h = signature(centre(c), neighbours(c));
+        if (sig[2u * i] == h.x && sig[2u * i + 1u] == h.y) return;
+        sig[2u * i] = h.x;
+        sig[2u * i + 1u] = h.y;
+    }
+    uint k = atomicAdd(work[WORK_NC], 1u);
+    work[WORK_LIST_C + k] = i;
+    atomicMax(work[WORK_CMD_C], (k + uint(LOCAL)) / uint(LOCAL));
 }
 """
 
@@ -537,6 +676,8 @@ KERNELS: dict[str, tuple[str, ...]] = {
     "splat_range": (_SPLAT, _SPLAT_RANGE),
     "splat_list": (_SPLAT, _SPLAT_LIST),
     "compact": (_COMPACT,),
+    "compact_rows": (_COMPACT_ROWS,),
+    "screen": (_HIST, _SCREEN),
     "test": (_HIST, _TEST),
     "apply": (_APPLY,),
     "finish": (_FINISH,),
@@ -563,7 +704,11 @@ def source(
         "MAXF": MAX_FOOTPRINT,
         "NCAM": ncam or nv,
         "LISTCAP": list_capacity,
-        "DEFINES": "#define ATOMIC_ONLY" if atomic_only else "",
+        "DEFINES": "\n".join(
+            [f"#define SIG_SEED_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_SEEDS)]
+            + [f"#define SIG_MUL_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_MULTIPLIERS)]
+            + (["#define ATOMIC_ONLY"] if atomic_only else [])
+        ),
     }
     for key, value in values.items():
         head = head.replace(f"@{key}@", str(value))

@@ -22,6 +22,16 @@ the box along one axis in order; in each slice only the *surface* voxels of the 
   coarse bins cannot make on natural textures); the voxel is kept when enough of the views agree
   with each other (:class:`KernelParams`), carved otherwise.
 
+* **skipping what did not change**: a voxel's verdict depends only on which sampled pixels of
+  its footprint each view sees (the footprint's place in the image is fixed for a voxel and a
+  view, and so are the image and the gains), and a voxel still solid was kept at its last test.
+  So each surface voxel first gets a *signature* — two 32-bit multiply-xorshift chains over the
+  views' 64-bit masks of seen footprint samples — and the colour test runs only where it differs
+  from the one stored at the voxel's last test (never tested: 0). The volume is the one of
+  testing every voxel, but for a collision of both chains (a one-view change always changes
+  them; any other, odds of about 2⁻⁶⁴ per voxel visited); in the late sweeps of a long carve
+  most of the surface is passed over (``evaluated_per_sweep`` in the report).
+
 Sweeps repeat until one carves nothing (or ``max_sweeps``). The per-slice kernels are in
 :mod:`worker.pipeline.carving.gl` (OpenGL compute) and :mod:`worker.pipeline.carving.kernels_numpy`
 (the reference); both implement :class:`CarveBackend`.
@@ -44,6 +54,12 @@ MAX_FOOTPRINT = 8
 """A footprint is sampled on at most this many pixels per side (stride sampling beyond)."""
 
 AXES = "xyz"
+
+SIGNATURE_SEEDS = (0x811C9DC5, 0x01000193)
+"""Start values of the two 32-bit chains of a voxel's visibility signature (the kernels' ``signature``)."""
+
+SIGNATURE_MULTIPLIERS = (0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D, 0x27D4EB2F)
+"""Odd multipliers of the signature's multiply-xorshift steps (two per chain)."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +84,9 @@ class KernelParams:
     """The threshold at level 0 (0–255 levels; ``CarveConfig.colour_threshold_floor``)."""
     saturation_level: int = 256
     """A footprint pixel's channel is clipped when its byte is at least this (≤ 255; 256: off)."""
+    skip_unchanged: bool = True
+    """Run the colour test on a surface voxel only when its visibility signature changed since
+    its last test (:data:`SIGNATURE_SEEDS`); off: on every surface voxel of every sweep."""
 
     def float32_colour(self) -> dict[str, np.float32]:
         """The mean-colour test's float32 constants on the 0–1 scale: the threshold at a level
@@ -109,10 +128,11 @@ class CarveBackend(Protocol):
     def render_start_depth(self) -> None:
         """``D_start`` ← the depth maps of the current volume (all surface voxels splatted)."""
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """One sweep along ``axis`` (+1: increasing index, −1: decreasing); returns the voxels
-        tested and carved in each slice, in visiting order; leaves ``D_start`` = this sweep's
-        ``D_inc``."""
+    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """One sweep along ``axis`` (+1: increasing index, −1: decreasing); returns per slice, in
+        visiting order, the surface voxels visited (``tested``), those the colour test ran on
+        (``evaluated``: all of them, or with ``skip_unchanged`` those whose signature changed)
+        and those carved; leaves ``D_start`` = this sweep's ``D_inc``."""
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull: carve every solid voxel whose centre projects inside the image of some
@@ -153,6 +173,7 @@ class SweepLog:
             "stopped_early": self.stopped_early,
             "carved_per_sweep": [s["carved"] for s in self.sweeps],
             "tested_per_sweep": [s["tested"] for s in self.sweeps],
+            "evaluated_per_sweep": [s["evaluated"] for s in self.sweeps],
             "time_per_sweep_s": [s["time_s"] for s in self.sweeps],
             "per_sweep": self.sweeps,
         }
@@ -176,11 +197,12 @@ def run_sweeps(
         t0 = time.perf_counter()
         if n == 0 or not alternate:
             backend.render_start_depth()
-        tested, carved = backend.sweep(axis, direction)
+        tested, evaluated, carved = backend.sweep(axis, direction)
         n_carved = int(carved.sum())
         entry: dict[str, Any] = {
             "direction": "+" if direction > 0 else "-",
             "tested": int(tested.sum()),
+            "evaluated": int(evaluated.sum()),
             "carved": n_carved,
             "time_s": round(time.perf_counter() - t0, 4),
         }

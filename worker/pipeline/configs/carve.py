@@ -184,6 +184,12 @@ class CarveConfig(StageConfig):
     voxels off the surface for the time of a full sweep (synthetic_stele, true cameras: 52 sweeps
     to a standstill, 44 with 0.001, the same F-score at 2 %: 80.5 / 80.6 %)."""
 
+    skip_unchanged: bool = True
+    """Run the colour test on a surface voxel only when what the views see of it changed since
+    its last test (a 64-bit signature of the seen footprint pixels); the others keep their
+    verdict, kept. The same volume as testing them all (but for a signature collision, odds of
+    about 2⁻⁶⁴ per voxel visited); off: every surface voxel in every sweep, as the paper does."""
+
     # ---- the optional visual-hull pre-carve ----------------------------------------------
     silhouette: Literal["auto", "on", "off"] = "auto"
     """Silhouette pre-carve (visual hull, Laurentini 1994) before the colour sweeps: ``auto``
