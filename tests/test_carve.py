@@ -316,15 +316,16 @@ def test_compact_by_runs_along_z_lists_the_slice_surface(scene: tuple[list, list
         gl.release()
 
 
-@pytest.mark.parametrize("axis", [0, 2])
-def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int) -> None:
+@pytest.mark.parametrize(("axis", "passes"), [(0, 1), (2, 1), (0, 50)])
+def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int, passes: int) -> None:
     """Sweeps to convergence with the colour test run only where a voxel's visibility signature
     changed: the GPU and the reference store the same signatures and carve, slice by slice, what
     testing every surface voxel carves; every sweep after the first passes some over, the last
-    (which carves nothing) most."""
+    (which carves nothing) most. With several passes over a slice, the same again, and the
+    voxels exposed in a slice are tested in the same sweep: fewer sweeps, as close to the sphere."""
     images, views, _ = sphere_scene(6, size=(100, 75), focal=130.0)
     grid = grid_for_box((-0.8, -0.7, -0.6), (0.8, 0.7, 0.6), 14)
-    params = KernelParams(colour_threshold=60.0)
+    params = KernelParams(colour_threshold=60.0, slice_passes=passes)
     every = GLCarver(grid, views, images, replace(params, skip_unchanged=False))
     gl = GLCarver(grid, views, images, params)
     ref = NumpyCarver(grid, views, images, params)
@@ -334,6 +335,7 @@ def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int) -> None:
         assert logs[0]["carved_per_sweep"] == logs[1]["carved_per_sweep"] == logs[2]["carved_per_sweep"]
         assert logs[0]["evaluated_per_sweep"] == logs[0]["tested_per_sweep"]
         assert logs[1]["evaluated_per_sweep"] == logs[2]["evaluated_per_sweep"]
+        assert logs[1]["most_slice_passes_per_sweep"] == logs[2]["most_slice_passes_per_sweep"]
         np.testing.assert_array_equal(every.occupancy(), gl.occupancy())
         np.testing.assert_array_equal(gl.occupancy(), ref.occupancy())
         np.testing.assert_array_equal(gl.signatures(), ref.sig)
@@ -342,7 +344,18 @@ def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int) -> None:
         assert evaluated[0] == tested[0]  # nothing known yet
         assert all(e < t for e, t in zip(evaluated[1:], tested[1:], strict=True)), (tested, evaluated)
         assert evaluated[-1] < 0.5 * tested[-1], (tested, evaluated)  # the sweep that carves nothing
-        assert len(tested) >= 4 and sum(logs[1]["carved_per_sweep"]) > 0.3 * grid.count
+        assert len(tested) >= 3 and sum(logs[1]["carved_per_sweep"]) > 0.3 * grid.count
+        if passes > 1:
+            assert max(logs[1]["most_slice_passes_per_sweep"]) > 2
+            one = GLCarver(grid, views, images, replace(params, slice_passes=1))
+            try:
+                log1 = run_sweeps(one, axis, 30, True).report()
+                assert log1["most_slice_passes_per_sweep"] == [1] * log1["sweeps"]
+                assert logs[1]["sweeps"] < log1["sweeps"], (logs[1]["sweeps"], log1["sweeps"])
+                truth = true_sphere(grid)  # as close to it (14 voxels across: 0.648 and 0.655 along x)
+                assert iou3(gl.occupancy().astype(bool), truth) > iou3(one.occupancy().astype(bool), truth) - 0.02
+            finally:
+                one.release()
     finally:
         every.release()
         gl.release()
@@ -370,7 +383,13 @@ def test_carves_the_sphere(tmp_path: Path, scene: tuple[list, list, list]) -> No
     assert report["converged"] is True
     carved = report["carved_per_sweep"]
     assert isinstance(carved, list) and sum(carved) > 0
-    assert carved[-1] == 0 or (report["stopped_early"] and carved[-1] < 0.001 * (report["solid_voxels"] + carved[-1]))
+    solid = report["solid_voxels"]
+    # stopped by a sweep that carved nothing, or a round (both directions) under 0.1 % each
+    assert carved[-1] == 0 or (
+        report["stopped_early"]
+        and carved[-1] < 0.001 * (solid + carved[-1])
+        and carved[-2] < 0.001 * (solid + carved[-1] + carved[-2])
+    )
     assert len(report["time_per_sweep_s"]) == report["sweeps"] == len(carved)
     # the paper's rule (min_carved_fraction 0): sweeps until one carves nothing
     report0, vol0 = run_carve(tmp_path / "job", cfg.model_copy(update={"min_carved_fraction": 0.0}))

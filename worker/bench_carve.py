@@ -12,7 +12,8 @@ Cases:
   the object mask (threshold 0.19 on the black background, largest component, holes filled)
   in every frame, and separately in the frames not used by the colour test;
 * **speed**: a 200 × 176 × 138 voxel box (the size in Sainz et al. 2003) around the dinoRing
-  object, 12 views, with and without the silhouette pre-carve;
+  object, 12 views, with and without the silhouette pre-carve, and without it with 1000 passes
+  over each slice (``slice_passes``);
 * **stele sanity**: synthetic_stele/video.mp4 with its true cameras and the exposure stage's
   gains (with and without them; and with the histogram test alone, and stricter partner
   fractions), the box of gt/bbox.json grown by 10 % (floor just above the
@@ -255,9 +256,14 @@ def ring_cases(datasets: Path, name: str) -> list[dict[str, Any]]:
             results.append(report_case(f"{name} default, {label}", carve_case(root, cfg)))
         if name == "dinoRing":
             lo, hi = fitted_box(box, (200, 176, 138), 0.05)
-            for hull in ("on", "off"):
-                cfg = CarveConfig.model_validate({"box_min": lo, "box_max": hi, "views": 12, "silhouette": hull})
-                results.append(report_case(f"{name} 200x176x138, 12 views, silhouette {hull}", carve_case(root, cfg)))
+            speed: list[tuple[str, dict[str, Any]]] = [
+                ("silhouette on", {"silhouette": "on"}),
+                ("silhouette off", {"silhouette": "off"}),
+                ("silhouette off, 1000 passes per slice", {"silhouette": "off", "slice_passes": 1000}),
+            ]
+            for label, opts in speed:
+                cfg = CarveConfig.model_validate({"box_min": lo, "box_max": hi, "views": 12, **opts})
+                results.append(report_case(f"{name} 200x176x138, 12 views, {label}", carve_case(root, cfg)))
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return results

@@ -107,6 +107,7 @@ def kernel_params(cfg: CarveConfig, hull: bool = True, threshold: float = 255.0)
         colour_floor=cfg.colour_threshold_floor,
         saturation_level=cfg.saturation_level,
         skip_unchanged=cfg.skip_unchanged,
+        slice_passes=cfg.slice_passes,
     )
 
 

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from worker.pipeline.carving import shaders
 from worker.pipeline.carving.silhouette import hull_blocks
-from worker.pipeline.carving.sweep import KernelParams, slice_order, slice_plane
+from worker.pipeline.carving.sweep import KernelParams, SliceCounts, slice_order, slice_plane
 from worker.pipeline.carving.views import CarveView, camera_table
 from worker.pipeline.carving.volume import Grid
 
@@ -133,7 +133,9 @@ class GLCarver:
                 "screen",
                 "test",
                 "apply",
-                "finish",
+                "tally",
+                "promote",
+                "advance",
                 "debug_project",
                 "debug_hist",
             )
@@ -267,11 +269,14 @@ class GLCarver:
         dispatch(prog, self._grid_range(prog))
         self.ctx.memory_barrier()
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-        """Per slice: compact (list A ← the solid surface voxels) → screen (over A, indirect:
-        list C ← those whose signature changed, or all) → test (over C, indirect) → apply (over
-        A: carve, list B ← the slice's surface left) → finish (counts, empty A and C) → splat
-        (over B, indirect), a memory barrier after each."""
+    def sweep(self, axis: int, direction: int) -> SliceCounts:
+        """Per slice: compact (list A ← the solid surface voxels), then up to ``slice_passes``
+        passes of screen (over A, indirect: list C ← those whose signature changed, or all) →
+        test (over C, indirect) → tally (count, empty C) → apply (over A: carve, list B ← the
+        slice's surface left, list C ← the voxels the carving exposed) → promote (A ← C) →
+        advance (counts of A), while a pass exposed voxels; then splat (over B, indirect); a
+        memory barrier after each. With more than one pass the host reads list A's length
+        after each pass (one small read back)."""
         n = self.grid.dims[axis]
         self.d_inc.write(self.inf_depth)
         self.counts.clear()
@@ -279,31 +284,49 @@ class GLCarver:
         self.listed.clear()
         self._reset_work()
         self._bind()
-        screen, test, apply = self.programs["screen"], self.programs["test"], self.programs["apply"]
-        finish, splat = self.programs["finish"], self.programs["splat_list"]
+        p = self.programs
+        screen, test, apply, splat = p["screen"], p["test"], p["apply"], p["splat_list"]
         for prog in (screen, test):
             _set(prog, "axis", axis)
             _set(prog, "dir", direction)
         _set(apply, "axis", axis)
+        passes = self.params.slice_passes
+        made = np.zeros(n, dtype=np.int64)
         for pos, k in enumerate(slice_order(n, direction)):
             _set(test, "slot", pos)
-            _set(finish, "slot", pos)
+            _set(p["tally"], "slot", pos)
             for prog in (screen, test):
                 _set(prog, "plane", float(slice_plane(self.grid, axis, k)))
             self._compact(axis, k)
-            screen.run_indirect(self.work, 0)
-            self.ctx.memory_barrier()
-            test.run_indirect(self.work, 24)
-            self.ctx.memory_barrier()
-            apply.run_indirect(self.work, 0)
-            self.ctx.memory_barrier()
-            finish.run(1, 1, 1)
-            self.ctx.memory_barrier()
+            for step in range(passes):
+                made[pos] = step + 1
+                last = step == passes - 1
+                screen.run_indirect(self.work, 0)
+                self.ctx.memory_barrier()
+                test.run_indirect(self.work, 24)
+                self.ctx.memory_barrier()
+                p["tally"].run(1, 1, 1)
+                self.ctx.memory_barrier()
+                _set(apply, "first", int(step == 0))
+                apply.run_indirect(self.work, 0)
+                self.ctx.memory_barrier()
+                if not last:
+                    p["promote"].run_indirect(self.work, 24)
+                    self.ctx.memory_barrier()
+                _set(p["advance"], "carry", int(not last))
+                p["advance"].run(1, 1, 1)
+                self.ctx.memory_barrier()
+                if not last and self._list_a_length() == 0:
+                    break
             splat.run_indirect(self.work, 12)
             self.ctx.memory_barrier()
         counts = np.frombuffer(self.counts.read(size=12 * n), dtype=np.uint32).reshape(n, 3).astype(np.int64)
         self.d_start, self.d_inc = self.d_inc, self.d_start
-        return counts[:, 0], counts[:, 2], counts[:, 1]
+        return SliceCounts(tested=counts[:, 0], evaluated=counts[:, 2], carved=counts[:, 1], passes=made)
+
+    def _list_a_length(self) -> int:
+        """The length of work list A (read back)."""
+        return int(np.frombuffer(self.work.read(size=4, offset=36), dtype=np.uint32)[0])
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull pre-carve (the per-voxel test of :meth:`NumpyCarver.silhouette_carve

@@ -58,6 +58,7 @@ from worker.pipeline.carving.sweep import (
     SIGNATURE_MULTIPLIERS,
     SIGNATURE_SEEDS,
     KernelParams,
+    SliceCounts,
     slice_order,
     slice_plane,
 )
@@ -224,6 +225,8 @@ class NumpyCarver:
         self.d_inc = self.d_start.copy()
         self.sig = np.zeros((*grid.dims, 2), dtype=np.uint32)
         """(X, Y, Z, 2) the signature stored at each voxel's last test (0, 0: never tested)."""
+        self.last_evaluated = 0
+        """Voxels the colour test ran on in the last :meth:`carve_pass`."""
 
     # -- kernels --------------------------------------------------------------------------
 
@@ -377,30 +380,42 @@ class NumpyCarver:
         ijk = np.argwhere(self.occ).astype(np.int64)
         self.splat(self.d_start, self.surface_voxels(ijk))
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    def sweep(self, axis: int, direction: int) -> SliceCounts:
         n = self.grid.dims[axis]
-        tested = np.zeros(n, dtype=np.int64)
-        evaluated = np.zeros(n, dtype=np.int64)
-        carved = np.zeros(n, dtype=np.int64)
+        counts = SliceCounts(*(np.zeros(n, dtype=np.int64) for _ in range(4)))
         self.d_inc = np.full((self.V, self.H, self.W), INF, dtype=F32)
         for pos, k in enumerate(slice_order(n, direction)):
             ijk = self.surface_voxels(slice_voxels(self.occ, axis, k))
-            tested[pos] = len(ijk)
-            if len(ijk):
-                plane = slice_plane(self.grid, axis, k)
-                if self.params.skip_unchanged:  # test only where the signature changed
-                    h = self.signatures(ijk, axis, direction, plane)
-                    i, j, w = ijk[:, 0], ijk[:, 1], ijk[:, 2]
-                    changed = np.any(self.sig[i, j, w] != h, axis=1)
-                    self.sig[i[changed], j[changed], w[changed]] = h[changed]
-                    ijk = ijk[changed]
-                evaluated[pos] = len(ijk)
-                gone = ijk[~self.test_voxels(ijk, axis, direction, plane)] if len(ijk) else ijk
-                self.occ[gone[:, 0], gone[:, 1], gone[:, 2]] = False
-                carved[pos] = len(gone)
+            listed = np.zeros(self.grid.dims, dtype=bool)  # the voxels put in a pass this slice
+            plane = slice_plane(self.grid, axis, k)
+            for _ in range(self.params.slice_passes):
+                if not len(ijk):
+                    break
+                listed[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+                counts.passes[pos] += 1
+                counts.tested[pos] += len(ijk)
+                gone = self.carve_pass(ijk, axis, direction, plane)
+                counts.evaluated[pos] += self.last_evaluated
+                counts.carved[pos] += len(gone)
+                ijk = exposed_in_slice(self.occ, listed, gone, axis)
             self.splat(self.d_inc, self.surface_voxels(slice_voxels(self.occ, axis, k)))
         self.d_start = self.d_inc
-        return tested, evaluated, carved
+        return counts
+
+    def carve_pass(self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32) -> NDArray[np.int64]:
+        """Test the surface voxels ``ijk`` (N, 3) of the slice at ``plane`` (with
+        ``skip_unchanged``, only those whose signature changed: their number in
+        ``last_evaluated``) and carve those that fail; returns the carved ones (M, 3)."""
+        if self.params.skip_unchanged:
+            h = self.signatures(ijk, axis, direction, plane)
+            i, j, w = ijk[:, 0], ijk[:, 1], ijk[:, 2]
+            changed = np.any(self.sig[i, j, w] != h, axis=1)
+            self.sig[i[changed], j[changed], w[changed]] = h[changed]
+            ijk = ijk[changed]
+        self.last_evaluated = len(ijk)
+        gone = ijk[~self.test_voxels(ijk, axis, direction, plane)] if len(ijk) else ijk
+        self.occ[gone[:, 0], gone[:, 1], gone[:, 2]] = False
+        return gone
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull: carve every voxel whose centre projects inside some view's image but
@@ -426,6 +441,25 @@ class NumpyCarver:
 
     def solid_count(self) -> int:
         return int(self.occ.sum())
+
+
+def exposed_in_slice(
+    occ: NDArray[np.bool_], listed: NDArray[np.bool_], gone: NDArray[np.int64], axis: int
+) -> NDArray[np.int64]:
+    """(M, 3) the solid voxels not yet ``listed`` (X, Y, Z) bool that are in-slice 6-neighbours
+    (not along ``axis``) of the just carved voxels ``gone`` (N, 3): the surface the carving
+    exposed in the slice, in index order."""
+    dims = np.array(occ.shape)
+    found = np.zeros(occ.shape, dtype=bool)
+    for a in range(3):
+        if a == axis:
+            continue
+        for step in (1, -1):
+            nb = gone.copy()
+            nb[:, a] += step
+            nb = nb[(nb[:, a] >= 0) & (nb[:, a] < dims[a])]
+            found[nb[:, 0], nb[:, 1], nb[:, 2]] = True
+    return np.argwhere(found & occ & ~listed).astype(np.int64)
 
 
 def normalise(hist: NDArray[np.float32]) -> NDArray[np.float32]:

@@ -215,12 +215,13 @@ void main() {
 """
 
 _SPLAT_LIST = """
-// over list B (indirect dispatch): the surface voxels of the slice after carving
+// over list B (indirect dispatch): the surface voxels of the slice after carving (and those a
+// later pass over the slice carved, passed over)
 void main() {
     uint n = gl_GlobalInvocationID.x;
     if (n >= work[WORK_NB]) return;
     ivec3 c = voxel_of(work[WORK_LIST_B + n]);
-    splat_voxel(c, neighbours(c));
+    if (occupied(c)) splat_voxel(c, neighbours(c));
 }
 """
 
@@ -298,6 +299,7 @@ void main() {
 
 _APPLY = """
 uniform int axis;
+uniform int first;
 
 void append_b(uint v) {
     uint k = atomicAdd(work[WORK_NB], 1u);
@@ -305,18 +307,25 @@ void append_b(uint v) {
     atomicMax(work[WORK_CMD_B], (k + uint(LOCAL)) / uint(LOCAL));
 }
 
-// over list A (indirect dispatch): carve the flagged voxels and put the solid surface voxels of
-// the slice left into list B. A kept voxel of A stays on the surface; a solid voxel not in A had
-// six solid neighbours, and joins the surface when one in the slice is carved now (its neighbours
-// in the other slices are not carved in this slice's step): the carved voxel's unflagged solid
-// in-slice neighbours join B once each (claimed through the listed bits, A's already set)
+void append_c(uint v) {
+    uint k = atomicAdd(work[WORK_NC], 1u);
+    work[WORK_LIST_C + k] = v;
+    atomicMax(work[WORK_CMD_C], (k + uint(LOCAL)) / uint(LOCAL));
+}
+
+// over list A (indirect dispatch, list C empty): carve the flagged voxels and put the solid
+// surface voxels of the slice left into list B. A kept voxel of A stays on the surface (in B
+// already after the slice's first pass); a solid voxel not in A had six solid neighbours, and
+// joins the surface when one in the slice is carved now (its neighbours in the other slices are
+// not carved in this slice's step): the carved voxel's unflagged solid in-slice neighbours join
+// B, and list C (the next pass's voxels), once each (claimed through the listed bits, A's set)
 void main() {
     uint id = gl_GlobalInvocationID.x;
     if (id >= work[WORK_NA]) return;
     uint i = work[WORK_LIST_A + id];
     uint bit = 1u << (i & 31u);
     if ((flags[i >> 5] & bit) == 0u) {
-        append_b(i);
+        if (first != 0) append_b(i);
         return;
     }
     atomicAnd(occ[i >> 5], ~bit);
@@ -330,23 +339,47 @@ void main() {
             uint j = vindex(n);
             uint nbit = 1u << (j & 31u);
             if ((flags[j >> 5] & nbit) != 0u || (occ[j >> 5] & nbit) == 0u) continue;
-            if ((atomicOr(listed[j >> 5], nbit) & nbit) == 0u) append_b(j);
+            if ((atomicOr(listed[j >> 5], nbit) & nbit) == 0u) {
+                append_b(j);
+                append_c(j);
+            }
         }
     }
 }
 """
 
-_FINISH = """
+_TALLY = """
 uniform int slot;
 
-// after a slice: its counts of surface voxels and of those tested; lists A and C emptied (one
-// work group, one invocation)
+// after the test of a pass: the slice's counts of surface voxels visited and tested grow by
+// lists A and C; list C emptied (one work group, one invocation)
 void main() {
     if (gl_LocalInvocationIndex != 0u) return;
-    counts[3 * slot] = work[WORK_NA];
-    counts[3 * slot + 2] = work[WORK_NC];
-    work[WORK_NA] = 0u;
-    work[WORK_CMD_A] = 0u;
+    counts[3 * slot] += work[WORK_NA];
+    counts[3 * slot + 2] += work[WORK_NC];
+    work[WORK_NC] = 0u;
+    work[WORK_CMD_C] = 0u;
+}
+"""
+
+_PROMOTE = """
+// over list C (indirect dispatch): copied into list A (the next pass's voxels)
+void main() {
+    uint id = gl_GlobalInvocationID.x;
+    if (id >= work[WORK_NC]) return;
+    work[WORK_LIST_A + id] = work[WORK_LIST_C + id];
+}
+"""
+
+_ADVANCE = """
+uniform int carry;
+
+// after a pass: list A <- list C when carry (promoted), else emptied; list C emptied (one work
+// group, one invocation)
+void main() {
+    if (gl_LocalInvocationIndex != 0u) return;
+    work[WORK_NA] = carry != 0 ? work[WORK_NC] : 0u;
+    work[WORK_CMD_A] = carry != 0 ? work[WORK_CMD_C] : 0u;
     work[WORK_NC] = 0u;
     work[WORK_CMD_C] = 0u;
 }
@@ -680,7 +713,9 @@ KERNELS: dict[str, tuple[str, ...]] = {
     "screen": (_HIST, _SCREEN),
     "test": (_HIST, _TEST),
     "apply": (_APPLY,),
-    "finish": (_FINISH,),
+    "tally": (_TALLY,),
+    "promote": (_PROMOTE,),
+    "advance": (_ADVANCE,),
     "silhouette": (_SILHOUETTE,),
     "debug_project": (_DEBUG_PROJECT,),
     "debug_hist": (_HIST, _DEBUG_HIST),

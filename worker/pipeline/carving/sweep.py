@@ -84,6 +84,9 @@ class KernelParams:
     """The threshold at level 0 (0–255 levels; ``CarveConfig.colour_threshold_floor``)."""
     saturation_level: int = 256
     """A footprint pixel's channel is clipped when its byte is at least this (≤ 255; 256: off)."""
+    slice_passes: int = 1
+    """Passes over each slice in a sweep: after the first, the voxels that the pass's carving
+    exposed in the slice are tested at once (1: the paper's sweep, which tests them in the next)."""
     skip_unchanged: bool = True
     """Run the colour test on a surface voxel only when its visibility signature changed since
     its last test (:data:`SIGNATURE_SEEDS`); off: on every surface voxel of every sweep."""
@@ -122,17 +125,29 @@ class KernelParams:
         }
 
 
+@dataclass(frozen=True)
+class SliceCounts:
+    """What one sweep did in each slice, in visiting order: (N,) int64 arrays."""
+
+    tested: NDArray[np.int64]
+    """Surface voxels visited (in every pass over the slice)."""
+    evaluated: NDArray[np.int64]
+    """Those the colour test ran on (all, or with ``skip_unchanged`` those whose signature changed)."""
+    carved: NDArray[np.int64]
+    """Voxels carved."""
+    passes: NDArray[np.int64]
+    """Passes made over the slice (at most ``slice_passes``)."""
+
+
 class CarveBackend(Protocol):
     """What the sweep needs from a kernel backend (the occupancy lives in the backend)."""
 
     def render_start_depth(self) -> None:
         """``D_start`` ← the depth maps of the current volume (all surface voxels splatted)."""
 
-    def sweep(self, axis: int, direction: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-        """One sweep along ``axis`` (+1: increasing index, −1: decreasing); returns per slice, in
-        visiting order, the surface voxels visited (``tested``), those the colour test ran on
-        (``evaluated``: all of them, or with ``skip_unchanged`` those whose signature changed)
-        and those carved; leaves ``D_start`` = this sweep's ``D_inc``."""
+    def sweep(self, axis: int, direction: int) -> SliceCounts:
+        """One sweep along ``axis`` (+1: increasing index, −1: decreasing); returns what it did
+        in each slice; leaves ``D_start`` = this sweep's ``D_inc``."""
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull: carve every solid voxel whose centre projects inside the image of some
@@ -174,6 +189,7 @@ class SweepLog:
             "carved_per_sweep": [s["carved"] for s in self.sweeps],
             "tested_per_sweep": [s["tested"] for s in self.sweeps],
             "evaluated_per_sweep": [s["evaluated"] for s in self.sweeps],
+            "most_slice_passes_per_sweep": [s["most_slice_passes"] for s in self.sweeps],
             "time_per_sweep_s": [s["time_s"] for s in self.sweeps],
             "per_sweep": self.sweeps,
         }
@@ -187,22 +203,27 @@ def run_sweeps(
     progress: Callable[[int, int], None] | None = None,
     min_carved_fraction: float = 0.0,
 ) -> SweepLog:
-    """Sweep until a sweep carves nothing — or fewer than ``min_carved_fraction`` of the solid
-    voxels it started from (0: the paper's rule, until the volume stops changing) — or
-    ``max_sweeps`` were done. ``progress(sweep, carved)`` is called after each sweep."""
+    """Sweep until a sweep carves nothing — or, ``min_carved_fraction`` > 0, until a round (the
+    last sweep, and with ``alternate`` the one before it too, in the other direction) carved
+    fewer than that fraction of the solid voxels in each sweep (0: the paper's rule, until the
+    volume stops changing) — or ``max_sweeps`` were done. One direction's sweep can carve little
+    while the other's still carves much (a visibility front moves one voxel per sweep against
+    each), hence both. ``progress(sweep, carved)`` is called after each sweep."""
     log = SweepLog(axis=axis)
     direction = 1
     solid = backend.solid_count() if min_carved_fraction > 0 else 0
+    round_low: list[bool] = []
     for n in range(max_sweeps):
         t0 = time.perf_counter()
         if n == 0 or not alternate:
             backend.render_start_depth()
-        tested, evaluated, carved = backend.sweep(axis, direction)
-        n_carved = int(carved.sum())
+        counts = backend.sweep(axis, direction)
+        n_carved = int(counts.carved.sum())
         entry: dict[str, Any] = {
             "direction": "+" if direction > 0 else "-",
-            "tested": int(tested.sum()),
-            "evaluated": int(evaluated.sum()),
+            "tested": int(counts.tested.sum()),
+            "evaluated": int(counts.evaluated.sum()),
+            "most_slice_passes": int(counts.passes.max(initial=0)),
             "carved": n_carved,
             "time_s": round(time.perf_counter() - t0, 4),
         }
@@ -212,7 +233,8 @@ def run_sweeps(
         if n_carved == 0:
             log.converged = True
             break
-        if n_carved < min_carved_fraction * solid:
+        round_low = [*round_low, n_carved < min_carved_fraction * solid][-(2 if alternate else 1) :]
+        if len(round_low) == (2 if alternate else 1) and all(round_low):
             log.converged = True
             log.stopped_early = True
             break

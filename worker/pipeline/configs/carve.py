@@ -179,10 +179,23 @@ class CarveConfig(StageConfig):
     """Stop after this many sweeps even if voxels were still carved in the last one."""
 
     min_carved_fraction: float = Field(0.001, ge=0.0, lt=1.0)
-    """Also stop once a sweep carves fewer than this fraction of the solid voxels (0: the paper's
-    rule, sweep until a sweep carves nothing). The last sweeps of a long carve each take a few
-    voxels off the surface for the time of a full sweep (synthetic_stele, true cameras: 52 sweeps
-    to a standstill, 44 with 0.001, the same F-score at 2 %: 80.5 / 80.6 %)."""
+    """Also stop once a round of sweeps (the last two, one per direction, with ``alternate``)
+    carved fewer than this fraction of the solid voxels in each sweep (0: the paper's rule,
+    sweep until a sweep carves nothing). The last sweeps of a long carve each take a few voxels
+    off the surface for the time of a full sweep (synthetic_stele, true cameras: 52 sweeps to a
+    standstill, 44 with 0.001, the same F-score at 2 %: 80.5 / 80.6 %, in session 3). Both
+    directions, because one can carve little while the other still carves much (the stele with
+    passes over the slices: 453 against 2,208 voxels)."""
+
+    slice_passes: int = Field(1, ge=1, le=100_000)
+    """Passes over each slice in a sweep: after the first, the voxels that the pass's carving
+    exposed in the slice (in-slice neighbours of carved voxels) are tested at once, until a pass
+    exposes none or this many passes were made. 1 (the default): the paper's sweep, where they
+    wait for the next sweep, so that carving moves along the slices by one voxel per sweep.
+    Measured in session 10 (1 against 1000 passes): dinoRing's speed case without the pre-carve
+    33 → 15 sweeps, 45.8 → 26.8 s; synthetic_stele with true cameras 39 → 33 sweeps and no
+    faster, the mesh's p90 error 0.48 → 0.57 % and F-score at 2 % 99.75 → 98.94 % (exposed
+    voxels are judged at once with the start-of-sweep maps, so from the swept side only)."""
 
     skip_unchanged: bool = True
     """Run the colour test on a surface voxel only when what the views see of it changed since
