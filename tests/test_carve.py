@@ -20,7 +20,7 @@ from worker.pipeline import carve
 from worker.pipeline.carving import shaders
 from worker.pipeline.carving.gl import MAX_GROUPS, GLCarver
 from worker.pipeline.carving.kernels_numpy import NumpyCarver, neighbour_bits, project, slice_voxels, voxel_centres
-from worker.pipeline.carving.sweep import KernelParams, run_sweeps, slice_plane
+from worker.pipeline.carving.sweep import KernelParams, SliceCounts, run_sweeps, slice_plane
 from worker.pipeline.carving.views import CarveView, camera_table
 from worker.pipeline.carving.volume import Grid, grid_for_box
 from worker.pipeline.colmap_io import CameraModel, ImagePose, Model, write_text
@@ -338,8 +338,11 @@ def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int, passes: int
         assert logs[1]["most_slice_passes_per_sweep"] == logs[2]["most_slice_passes_per_sweep"]
         np.testing.assert_array_equal(every.occupancy(), gl.occupancy())
         np.testing.assert_array_equal(gl.occupancy(), ref.occupancy())
-        np.testing.assert_array_equal(gl.signatures(), ref.sig)
-        assert not every.signatures().any()  # nothing stored without the skip
+        sig, tested = gl.signatures()
+        np.testing.assert_array_equal(sig, ref.sig)
+        np.testing.assert_array_equal(tested.astype(bool), ref.tested)
+        assert ref.tested.sum() >= sum(logs[1]["carved_per_sweep"][1:])  # more than the first sweep's
+        assert not every.signatures()[1].any()  # nothing stored without the skip
         tested, evaluated = logs[1]["tested_per_sweep"], logs[1]["evaluated_per_sweep"]
         assert evaluated[0] == tested[0]  # nothing known yet
         assert all(e < t for e, t in zip(evaluated[1:], tested[1:], strict=True)), (tested, evaluated)
@@ -359,6 +362,50 @@ def test_skipping_unchanged_voxels_carves_the_same_volume(axis: int, passes: int
     finally:
         every.release()
         gl.release()
+
+
+class ScriptedSweeps:
+    """A backend whose sweeps carve given numbers of voxels (``run_sweeps``' stopping rule)."""
+
+    def __init__(self, carved: list[int], solid: int) -> None:
+        self.carved, self.solid, self.directions = list(carved), solid, []
+
+    def render_start_depth(self) -> None:
+        pass
+
+    def sweep(self, axis: int, direction: int) -> SliceCounts:
+        self.directions.append(direction)
+        n = self.carved.pop(0)
+        self.solid -= n
+        one = np.ones(1, dtype=np.int64)
+        return SliceCounts(tested=one * (n + 10), evaluated=one * n, carved=one * n, passes=one)
+
+    def silhouette_carve(self, views: Any, masks: Any) -> int:
+        return 0
+
+    def occupancy(self) -> NDArray[np.uint8]:
+        return np.zeros((1, 1, 1), dtype=np.uint8)
+
+    def solid_count(self) -> int:
+        return self.solid
+
+
+def test_sweeps_stop_after_a_round_under_the_fraction() -> None:
+    """With alternating directions a sweep under ``min_carved_fraction`` stops the carve only
+    when the sweep before it, the other way, was under it too; without, at once; a sweep that
+    carves nothing always stops it."""
+    script = [5000, 50, 3000, 40, 60, 500, 500]  # 100 000 solid: the fraction 0.001 is ~100
+    backend = ScriptedSweeps(script, 100_000)
+    log = run_sweeps(backend, 0, 30, True, min_carved_fraction=0.001)
+    assert [s["carved"] for s in log.sweeps] == [5000, 50, 3000, 40, 60]
+    assert log.converged and log.stopped_early
+    assert backend.directions == [1, -1, 1, -1, 1]
+    log = run_sweeps(ScriptedSweeps(script, 100_000), 0, 30, False, min_carved_fraction=0.001)
+    assert [s["carved"] for s in log.sweeps] == [5000, 50] and log.stopped_early
+    log = run_sweeps(ScriptedSweeps([5000, 0, 7], 100_000), 0, 30, True, min_carved_fraction=0.001)
+    assert len(log.sweeps) == 2 and log.converged and not log.stopped_early
+    log = run_sweeps(ScriptedSweeps(script, 100_000), 0, 4, True, min_carved_fraction=0.001)
+    assert len(log.sweeps) == 4 and not log.converged
 
 
 # --------------------------------------------------------------------------------------------

@@ -148,8 +148,11 @@ class GLCarver:
         self.flags.clear()
         self.listed = self.ctx.buffer(reserve=len(pack_bits(occ)))
         self.listed.clear()
-        self.sig = self.ctx.buffer(reserve=8 * grid.count)
+        skip = params.skip_unchanged  # the signatures and tested bits only when used (8 B per voxel)
+        self.sig = self.ctx.buffer(reserve=8 * grid.count if skip else 8)
         self.sig.clear()
+        self.tested = self.ctx.buffer(reserve=len(pack_bits(occ)) if skip else 4)
+        self.tested.clear()
         depth_bytes = self.V * self.H * self.W * 4
         self.d_start = self.ctx.buffer(reserve=depth_bytes)
         self.d_inc = self.ctx.buffer(reserve=depth_bytes)
@@ -201,6 +204,7 @@ class GLCarver:
         self.img.bind_to_storage_buffer(7)
         self.work.bind_to_storage_buffer(8)
         self.sig.bind_to_storage_buffer(9)
+        self.tested.bind_to_storage_buffer(10)
 
     def _reset_work(self) -> None:
         """Empty the three work lists; their dispatch commands to (0, 1, 1)."""
@@ -389,10 +393,13 @@ class GLCarver:
         """(X, Y, Z) uint8 copy of the listed bits (the voxels put in a work list this sweep)."""
         return unpack_bits(self.listed.read(), self.grid.dims)
 
-    def signatures(self) -> NDArray[np.uint32]:
+    def signatures(self) -> tuple[NDArray[np.uint32], NDArray[np.uint8]]:
         """(X, Y, Z, 2) uint32 copy of the signatures stored at the voxels' last tests (0, 0:
-        never tested)."""
-        return np.frombuffer(self.sig.read(), dtype=np.uint32).reshape(*self.grid.dims, 2).copy()
+        never tested) and the (X, Y, Z) uint8 tested bits (all zero without ``skip_unchanged``)."""
+        if not self.params.skip_unchanged:
+            return np.zeros((*self.grid.dims, 2), dtype=np.uint32), np.zeros(self.grid.dims, dtype=np.uint8)
+        sig = np.frombuffer(self.sig.read(), dtype=np.uint32).reshape(*self.grid.dims, 2).copy()
+        return sig, unpack_bits(self.tested.read(), self.grid.dims)
 
     def project_grid(self) -> NDArray[np.float32]:
         """(X·Y·Z, V, 4) float32 ``(u, v, z, ok)`` of every voxel centre in every view."""
@@ -464,6 +471,7 @@ class GLCarver:
             self.counts,
             self.work,
             self.sig,
+            self.tested,
         ):
             obj.release()
         for prog in self.programs.values():

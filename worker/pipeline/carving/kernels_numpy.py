@@ -55,7 +55,8 @@ from numpy.typing import NDArray
 
 from worker.pipeline.carving.sweep import (
     MAX_FOOTPRINT,
-    SIGNATURE_MULTIPLIERS,
+    SIGNATURE_KEYS,
+    SIGNATURE_MIX,
     SIGNATURE_SEEDS,
     KernelParams,
     SliceCounts,
@@ -188,18 +189,26 @@ class Footprints:
                     yield jy * MAX_FOOTPRINT + jx, m, y, x
 
 
+def sig_mix(x: NDArray[np.uint32]) -> NDArray[np.uint32]:
+    """The signature rounds' 32-bit integer mix (the shaders' ``sig_mix``), (N,) uint32."""
+    m0, m1 = (np.uint32(m) for m in SIGNATURE_MIX)
+    x = x ^ (x >> np.uint32(16))
+    x = x * m0
+    x = x ^ (x >> np.uint32(15))
+    x = x * m1
+    return np.asarray(x ^ (x >> np.uint32(16)), dtype=np.uint32)
+
+
 def mix_signature(h: NDArray[np.uint32], masks: NDArray[np.uint32]) -> NDArray[np.uint32]:
-    """One view's step of the signature chains: ``h`` (N, 2) uint32 with that view's masks
-    (N, 2) uint32 (bits 0–31, 32–63) mixed in (the shaders' ``signature``); a new array."""
-    m0, m1, m2, m3 = (np.uint32(x) for x in SIGNATURE_MULTIPLIERS)
-    a = (h[:, 0] ^ masks[:, 0]) * m0
-    a ^= a >> np.uint32(15)
-    a = (a ^ masks[:, 1]) * m1
-    a ^= a >> np.uint32(13)
-    b = (h[:, 1] ^ masks[:, 1]) * m2
-    b ^= b >> np.uint32(16)
-    b = (b ^ masks[:, 0]) * m3
-    b ^= b >> np.uint32(15)
+    """One view's step of the signature: ``h`` (N, 2) uint32 with that view's masks (N, 2)
+    uint32 (bits 0–31, 32–63) XORed in and three Feistel rounds (the shaders' ``signature``);
+    a new array."""
+    k0, k1, k2 = (np.uint32(k) for k in SIGNATURE_KEYS)
+    a = h[:, 0] ^ masks[:, 0]
+    b = h[:, 1] ^ masks[:, 1]
+    a = a + sig_mix(b ^ k0)
+    b = b ^ sig_mix(a ^ k1)
+    a = a + sig_mix(b ^ k2)
     return np.stack([a, b], axis=1)
 
 
@@ -225,6 +234,8 @@ class NumpyCarver:
         self.d_inc = self.d_start.copy()
         self.sig = np.zeros((*grid.dims, 2), dtype=np.uint32)
         """(X, Y, Z, 2) the signature stored at each voxel's last test (0, 0: never tested)."""
+        self.tested = np.zeros(grid.dims, dtype=bool)
+        """(X, Y, Z) whether a signature is stored."""
         self.last_evaluated = 0
         """Voxels the colour test ran on in the last :meth:`carve_pass`."""
 
@@ -285,14 +296,13 @@ class NumpyCarver:
 
     def signatures(self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32) -> NDArray[np.uint32]:
         """(N, 2) uint32 visibility signatures of the surface voxels ``ijk`` of the slice at
-        ``plane`` during a sweep (:mod:`~worker.pipeline.carving.sweep`; word 0 odd)."""
+        ``plane`` during a sweep (:mod:`~worker.pipeline.carving.sweep`)."""
         X = voxel_centres(self.grid, ijk)
         nb6 = neighbour_bits(self.occ, ijk)
         h = np.tile(np.array(SIGNATURE_SEEDS, dtype=np.uint32), (len(ijk), 1))
         for v in range(self.V):
             depth = self.d_inc[v] if self.swept_side(v, axis, direction, plane) else self.d_start[v]
             h = mix_signature(h, self.view_masks(v, X, nb6, depth))
-        h[:, 0] |= np.uint32(1)
         return h
 
     def view_histograms(
@@ -388,11 +398,13 @@ class NumpyCarver:
             ijk = self.surface_voxels(slice_voxels(self.occ, axis, k))
             listed = np.zeros(self.grid.dims, dtype=bool)  # the voxels put in a pass this slice
             plane = slice_plane(self.grid, axis, k)
-            for _ in range(self.params.slice_passes):
+            for step in range(self.params.slice_passes):
+                if step and not len(ijk):
+                    break
+                counts.passes[pos] += 1  # as on the GPU, where the first pass runs over any list
                 if not len(ijk):
                     break
                 listed[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-                counts.passes[pos] += 1
                 counts.tested[pos] += len(ijk)
                 gone = self.carve_pass(ijk, axis, direction, plane)
                 counts.evaluated[pos] += self.last_evaluated
@@ -409,8 +421,9 @@ class NumpyCarver:
         if self.params.skip_unchanged:
             h = self.signatures(ijk, axis, direction, plane)
             i, j, w = ijk[:, 0], ijk[:, 1], ijk[:, 2]
-            changed = np.any(self.sig[i, j, w] != h, axis=1)
+            changed = ~self.tested[i, j, w] | np.any(self.sig[i, j, w] != h, axis=1)
             self.sig[i[changed], j[changed], w[changed]] = h[changed]
+            self.tested[i[changed], j[changed], w[changed]] = True
             ijk = ijk[changed]
         self.last_evaluated = len(ijk)
         gone = ijk[~self.test_voxels(ijk, axis, direction, plane)] if len(ijk) else ijk

@@ -22,7 +22,7 @@ than masking all ``V(V − 1)/2`` pairs.
 
 from __future__ import annotations
 
-from worker.pipeline.carving.sweep import MAX_FOOTPRINT, SIGNATURE_MULTIPLIERS, SIGNATURE_SEEDS
+from worker.pipeline.carving.sweep import MAX_FOOTPRINT, SIGNATURE_KEYS, SIGNATURE_MIX, SIGNATURE_SEEDS
 
 LOCAL_SIZE = 64
 
@@ -47,6 +47,7 @@ layout(std430, binding = 6) buffer Out { float outv[]; };
 layout(std430, binding = 7) readonly buffer Img { uint img[]; };
 layout(std430, binding = 8) buffer Work { uint work[]; };
 layout(std430, binding = 9) buffer Sig { uint sig[]; };
+layout(std430, binding = 10) buffer Tested { uint tested[]; };
 
 // the work buffer: three indirect dispatch commands (x, y, z), the three list lengths, the lists
 // (A: the slice's solid surface voxels; B: its surface after carving; C: those of A to test)
@@ -500,16 +501,29 @@ uvec2 view_mask(int v, vec3 X, uint nb6, bool inc) {
     return m;
 }
 
-// the 64-bit signature of what the views see of the voxel: their masks, in view order, through
-// two multiply-xorshift chains (each step a bijection, so one view's change always changes it)
+uint sig_mix(uint x) {
+    x ^= x >> 16;
+    x *= SIG_MIX_0;
+    x ^= x >> 15;
+    x *= SIG_MIX_1;
+    x ^= x >> 16;
+    return x;
+}
+
+// the 64-bit signature of what the views see of the voxel: each view's mask, in view order,
+// XORed into the state, stirred by three Feistel rounds (a bijection of the 64 bits: one view's
+// change always changes the signature)
 uvec2 signature(vec3 X, uint nb6) {
     uvec2 h = uvec2(SIG_SEED_0, SIG_SEED_1);
     for (int v = 0; v < NV; ++v) {
         uvec2 m = view_mask(v, X, nb6, use_inc(v));
-        h.x = (h.x ^ m.x) * SIG_MUL_0; h.x ^= h.x >> 15; h.x = (h.x ^ m.y) * SIG_MUL_1; h.x ^= h.x >> 13;
-        h.y = (h.y ^ m.y) * SIG_MUL_2; h.y ^= h.y >> 16; h.y = (h.y ^ m.x) * SIG_MUL_3; h.y ^= h.y >> 15;
+        uint a = h.x ^ m.x;
+        uint b = h.y ^ m.y;
+        a += sig_mix(b ^ SIG_KEY_0);
+        b ^= sig_mix(a ^ SIG_KEY_1);
+        a += sig_mix(b ^ SIG_KEY_2);
+        h = uvec2(a, b);
     }
-    h.x |= 1u;  // 0: never tested
     return h;
 }
 
@@ -613,9 +627,9 @@ _SCREEN = """
 uniform int skip;
 
 // over list A (indirect dispatch): list C <- the voxels to test. With skip, a voxel whose
-// signature equals the one stored at its last test is passed over (the same inputs give the
-// same verdict: kept, as it is still solid); the others get their new signature stored. Without
-// skip, all of list A, and no signature written.
+// signature equals the one stored at its last test (its tested bit set) is passed over (the
+// same inputs give the same verdict: kept, as it is still solid); the others get their new
+// signature stored. Without skip, all of list A, and no signature written.
 void main() {
     uint id = gl_GlobalInvocationID.x;
     if (id >= work[WORK_NA]) return;
@@ -623,9 +637,11 @@ void main() {
     if (skip != 0) {
         ivec3 c = voxel_of(i);
         uvec2 h = signature(centre(c), neighbours(c));
-        if (sig[2u * i] == h.x && sig[2u * i + 1u] == h.y) return;
+        uint bit = 1u << (i & 31u);
+        if ((tested[i >> 5] & bit) != 0u && sig[2u * i] == h.x && sig[2u * i + 1u] == h.y) return;
         sig[2u * i] = h.x;
         sig[2u * i + 1u] = h.y;
+        atomicOr(tested[i >> 5], bit);
     }
     uint k = atomicAdd(work[WORK_NC], 1u);
     work[WORK_LIST_C + k] = i;
@@ -741,7 +757,8 @@ def source(
         "LISTCAP": list_capacity,
         "DEFINES": "\n".join(
             [f"#define SIG_SEED_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_SEEDS)]
-            + [f"#define SIG_MUL_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_MULTIPLIERS)]
+            + [f"#define SIG_KEY_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_KEYS)]
+            + [f"#define SIG_MIX_{i} {x:#010x}u" for i, x in enumerate(SIGNATURE_MIX)]
             + (["#define ATOMIC_ONLY"] if atomic_only else [])
         ),
     }

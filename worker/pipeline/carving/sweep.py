@@ -25,12 +25,14 @@ the box along one axis in order; in each slice only the *surface* voxels of the 
 * **skipping what did not change**: a voxel's verdict depends only on which sampled pixels of
   its footprint each view sees (the footprint's place in the image is fixed for a voxel and a
   view, and so are the image and the gains), and a voxel still solid was kept at its last test.
-  So each surface voxel first gets a *signature* — two 32-bit multiply-xorshift chains over the
-  views' 64-bit masks of seen footprint samples — and the colour test runs only where it differs
-  from the one stored at the voxel's last test (never tested: 0). The volume is the one of
-  testing every voxel, but for a collision of both chains (a one-view change always changes
-  them; any other, odds of about 2⁻⁶⁴ per voxel visited); in the late sweeps of a long carve
-  most of the surface is passed over (``evaluated_per_sweep`` in the report).
+  So each surface voxel first gets a 64-bit *signature*: the views' 64-bit masks of seen
+  footprint samples, one after the other, XORed into the state and stirred by three Feistel
+  rounds (a bijection of the 64 bits), and the colour test runs only where it differs from the
+  one stored at the voxel's last test (a "tested" bit says there is one). Each view's step is
+  a bijection of the state, so a change in one view always changes the signature; changes in
+  several can cancel, with odds of about 2⁻⁶⁴ per voxel visited. Otherwise the volume is the one
+  of testing every voxel; in the late sweeps of a long carve most of the surface is passed over
+  (``evaluated_per_sweep`` in the report).
 
 Sweeps repeat until one carves nothing (or ``max_sweeps``). The per-slice kernels are in
 :mod:`worker.pipeline.carving.gl` (OpenGL compute) and :mod:`worker.pipeline.carving.kernels_numpy`
@@ -56,10 +58,16 @@ MAX_FOOTPRINT = 8
 AXES = "xyz"
 
 SIGNATURE_SEEDS = (0x811C9DC5, 0x01000193)
-"""Start values of the two 32-bit chains of a voxel's visibility signature (the kernels' ``signature``)."""
+"""Start value of a voxel's 64-bit visibility signature (two 32-bit words; the kernels' ``signature``)."""
 
-SIGNATURE_MULTIPLIERS = (0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D, 0x27D4EB2F)
-"""Odd multipliers of the signature's multiply-xorshift steps (two per chain)."""
+SIGNATURE_KEYS = (0x9E3779B9, 0x7F4A7C15, 0xF39CC060)
+"""Round keys of the signature's three Feistel rounds."""
+
+SIGNATURE_MIX = (0x7FEB352D, 0x846CA68B)
+"""Odd multipliers of the rounds' 32-bit integer mix (x ^= x >> 16; x *= m0; x ^= x >> 15; x *= m1;
+x ^= x >> 16)."""
+
+assert MAX_FOOTPRINT == 8, "the signature's footprint masks hold 8 × 8 samples in 64 bits"
 
 
 @dataclass(frozen=True)

@@ -189,8 +189,8 @@ class CarveConfig(StageConfig):
 
     slice_passes: int = Field(1, ge=1, le=100_000)
     """Passes over each slice in a sweep: after the first, the voxels that the pass's carving
-    exposed in the slice (in-slice neighbours of carved voxels) are tested at once, until a pass
-    exposes none or this many passes were made. 1 (the default): the paper's sweep, where they
+    newly exposed in the slice (solid in-slice neighbours of carved voxels, not tested in this
+    sweep yet) are tested at once, until a pass exposes none or this many passes were made. 1 (the default): the paper's sweep, where they
     wait for the next sweep, so that carving moves along the slices by one voxel per sweep.
     Measured in session 10 (1 against 1000 passes): dinoRing's speed case without the pre-carve
     33 → 15 sweeps, 45.8 → 26.8 s; synthetic_stele with true cameras 39 → 33 sweeps and no
@@ -199,9 +199,10 @@ class CarveConfig(StageConfig):
 
     skip_unchanged: bool = True
     """Run the colour test on a surface voxel only when what the views see of it changed since
-    its last test (a 64-bit signature of the seen footprint pixels); the others keep their
-    verdict, kept. The same volume as testing them all (but for a signature collision, odds of
-    about 2⁻⁶⁴ per voxel visited); off: every surface voxel in every sweep, as the paper does."""
+    its last test (a 64-bit signature of the seen footprint pixels; 8 bytes per voxel); the
+    others keep their verdict, kept. The same volume as testing them all (but for a signature
+    collision when several views change, odds of about 2⁻⁶⁴ per voxel visited); off: every
+    surface voxel in every sweep, as the paper does."""
 
     # ---- the optional visual-hull pre-carve ----------------------------------------------
     silhouette: Literal["auto", "on", "off"] = "auto"
