@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from tests.fixtures import write_images
 from worker.pipeline import carve
 from worker.pipeline.carving import shaders
-from worker.pipeline.carving.gl import MAX_GROUPS, GLCarver
+from worker.pipeline.carving.gl import CMD_A, LENGTH_A, MAX_GROUPS, GLCarver
 from worker.pipeline.carving.kernels_numpy import NumpyCarver, neighbour_bits, project, slice_voxels, voxel_centres
 from worker.pipeline.carving.sweep import KernelParams, SliceCounts, run_sweeps, slice_plane
 from worker.pipeline.carving.views import CarveView, camera_table
@@ -306,11 +306,11 @@ def test_compact_by_runs_along_z_lists_the_slice_surface(scene: tuple[list, list
                 gl._compact(axis, k)
                 work = np.frombuffer(gl.work.read(), dtype=np.uint32)
                 listed = np.flatnonzero(gl.unpack_listed())
-                got = np.sort(work[12 : 12 + work[9]])
+                got = np.sort(work[12 : 12 + work[LENGTH_A // 4]])
                 want = np.sort(np.ravel_multi_index(ref.surface_voxels(slice_voxels(ref.occ, axis, k)).T, grid.dims))
                 np.testing.assert_array_equal(got, want)
                 np.testing.assert_array_equal(listed, want)
-                assert work[0] == -(-len(want) // shaders.LOCAL_SIZE)  # the dispatch command
+                assert work[CMD_A // 4] == -(-len(want) // shaders.LOCAL_SIZE)  # the dispatch command
         assert 0 < int(ref.surface_voxels(np.argwhere(ref.occ)).shape[0]) < occ.sum()
     finally:
         gl.release()

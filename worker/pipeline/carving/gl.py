@@ -30,6 +30,13 @@ MAX_GROUPS = 65_535
 are split into chunks of this many)."""
 
 
+# byte offsets into the work buffer (its layout: the WORK_* defines of shaders._HEADER)
+CMD_A, CMD_B, CMD_C = 0, 12, 24
+"""The indirect dispatch commands over lists A, B and C."""
+LENGTH_A = 36
+"""List A's length."""
+
+
 SILHOUETTE_BLOCK = 8
 """Side (voxels) of the blocks the visual hull is first decided on."""
 
@@ -305,24 +312,24 @@ class GLCarver:
             for step in range(passes):
                 made[pos] = step + 1
                 last = step == passes - 1
-                screen.run_indirect(self.work, 0)
+                screen.run_indirect(self.work, CMD_A)
                 self.ctx.memory_barrier()
-                test.run_indirect(self.work, 24)
+                test.run_indirect(self.work, CMD_C)
                 self.ctx.memory_barrier()
                 p["tally"].run(1, 1, 1)
                 self.ctx.memory_barrier()
                 _set(apply, "first", int(step == 0))
-                apply.run_indirect(self.work, 0)
+                apply.run_indirect(self.work, CMD_A)
                 self.ctx.memory_barrier()
                 if not last:
-                    p["promote"].run_indirect(self.work, 24)
+                    p["promote"].run_indirect(self.work, CMD_C)
                     self.ctx.memory_barrier()
                 _set(p["advance"], "carry", int(not last))
                 p["advance"].run(1, 1, 1)
                 self.ctx.memory_barrier()
                 if not last and self._list_a_length() == 0:
                     break
-            splat.run_indirect(self.work, 12)
+            splat.run_indirect(self.work, CMD_B)
             self.ctx.memory_barrier()
         counts = np.frombuffer(self.counts.read(size=12 * n), dtype=np.uint32).reshape(n, 3).astype(np.int64)
         self.d_start, self.d_inc = self.d_inc, self.d_start
@@ -330,7 +337,7 @@ class GLCarver:
 
     def _list_a_length(self) -> int:
         """The length of work list A (read back)."""
-        return int(np.frombuffer(self.work.read(size=4, offset=36), dtype=np.uint32)[0])
+        return int(np.frombuffer(self.work.read(size=4, offset=LENGTH_A), dtype=np.uint32)[0])
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull pre-carve (the per-voxel test of :meth:`NumpyCarver.silhouette_carve
@@ -448,10 +455,10 @@ class GLCarver:
             _set(prog, "dir", direction)
             _set(prog, "plane", float(slice_plane(self.grid, axis, k)))
         self._compact(axis, k)
-        screen.run_indirect(self.work, 0)
+        screen.run_indirect(self.work, CMD_A)
         self.ctx.memory_barrier()
         _set(screen, "skip", int(self.params.skip_unchanged))
-        test.run_indirect(self.work, 24)
+        test.run_indirect(self.work, CMD_C)
         self.ctx.memory_barrier()
         flags = unpack_bits(self.flags.read(), self.grid.dims)
         self.flags.clear()

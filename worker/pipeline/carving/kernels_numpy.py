@@ -236,8 +236,6 @@ class NumpyCarver:
         """(X, Y, Z, 2) the signature stored at each voxel's last test (0, 0: never tested)."""
         self.tested = np.zeros(grid.dims, dtype=bool)
         """(X, Y, Z) whether a signature is stored."""
-        self.last_evaluated = 0
-        """Voxels the colour test ran on in the last :meth:`carve_pass`."""
 
     # -- kernels --------------------------------------------------------------------------
 
@@ -394,30 +392,32 @@ class NumpyCarver:
         n = self.grid.dims[axis]
         counts = SliceCounts(*(np.zeros(n, dtype=np.int64) for _ in range(4)))
         self.d_inc = np.full((self.V, self.H, self.W), INF, dtype=F32)
+        listed = np.zeros(self.grid.dims, dtype=bool)  # the voxels put in a pass this sweep
         for pos, k in enumerate(slice_order(n, direction)):
             ijk = self.surface_voxels(slice_voxels(self.occ, axis, k))
-            listed = np.zeros(self.grid.dims, dtype=bool)  # the voxels put in a pass this slice
             plane = slice_plane(self.grid, axis, k)
-            for step in range(self.params.slice_passes):
-                if step and not len(ijk):
-                    break
+            for _ in range(self.params.slice_passes):
                 counts.passes[pos] += 1  # as on the GPU, where the first pass runs over any list
                 if not len(ijk):
                     break
                 listed[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+                gone, evaluated = self.carve_pass(ijk, axis, direction, plane)
                 counts.tested[pos] += len(ijk)
-                gone = self.carve_pass(ijk, axis, direction, plane)
-                counts.evaluated[pos] += self.last_evaluated
+                counts.evaluated[pos] += evaluated
                 counts.carved[pos] += len(gone)
                 ijk = exposed_in_slice(self.occ, listed, gone, axis)
+                if not len(ijk):
+                    break
             self.splat(self.d_inc, self.surface_voxels(slice_voxels(self.occ, axis, k)))
         self.d_start = self.d_inc
         return counts
 
-    def carve_pass(self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32) -> NDArray[np.int64]:
+    def carve_pass(
+        self, ijk: NDArray[np.int64], axis: int, direction: int, plane: np.float32
+    ) -> tuple[NDArray[np.int64], int]:
         """Test the surface voxels ``ijk`` (N, 3) of the slice at ``plane`` (with
-        ``skip_unchanged``, only those whose signature changed: their number in
-        ``last_evaluated``) and carve those that fail; returns the carved ones (M, 3)."""
+        ``skip_unchanged``, only those whose signature changed) and carve those that fail;
+        returns the carved ones (M, 3) and the number tested."""
         if self.params.skip_unchanged:
             h = self.signatures(ijk, axis, direction, plane)
             i, j, w = ijk[:, 0], ijk[:, 1], ijk[:, 2]
@@ -425,10 +425,9 @@ class NumpyCarver:
             self.sig[i[changed], j[changed], w[changed]] = h[changed]
             self.tested[i[changed], j[changed], w[changed]] = True
             ijk = ijk[changed]
-        self.last_evaluated = len(ijk)
         gone = ijk[~self.test_voxels(ijk, axis, direction, plane)] if len(ijk) else ijk
         self.occ[gone[:, 0], gone[:, 1], gone[:, 2]] = False
-        return gone
+        return gone, len(ijk)
 
     def silhouette_carve(self, views: Sequence[CarveView], masks: NDArray[np.uint8]) -> int:
         """Visual hull: carve every voxel whose centre projects inside some view's image but
