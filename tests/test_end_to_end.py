@@ -89,7 +89,7 @@ def test_cameras_match_the_truth(job: Path) -> None:
     "sweeps, while the air hidden behind it "
     "from every view stays (54 % solid): vertices 0.13 m (median) and 0.30 m (80th percentile) off the cube/ground, "
     "none on its camera-facing sides; at a threshold of 40 the cube stays (89 % solid) but so does 78 % of the air "
-    "(session 9, /tmp analysis of this job); issue 4 open",
+    "(session 9, /tmp analysis of this job); docs/stages.md §6, 'Known failure'",
 )
 def test_mesh_lies_on_the_cube(job: Path) -> None:
     import trimesh
