@@ -12,10 +12,7 @@ the backward ratio test) from one (N1, N2) distance matrix, about five times fas
 
 The detections and the pairs run on :data:`THREADS` worker threads: OpenCV's SIFT and RANSAC and
 the BLAS product release the GIL, every task has its own SIFT object and counts, and the results
-are gathered in input order, so the matches are the same as one thread's. While the worker threads
-run, BLAS is held to one thread of its own (``threadpoolctl``): the tasks are the parallelism, and
-two BLAS threads per product would only contend for the cores (templeRing's key-frame pairs 1.02 →
-0.62–0.76 s on 2 cores)."""
+are gathered in input order, so the matches are the same as one thread's."""
 
 from __future__ import annotations
 
@@ -27,7 +24,6 @@ from typing import TypeVar
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from threadpoolctl import threadpool_limits
 
 from worker.pipeline.track import (
     MIN_RANSAC_POINTS,
@@ -60,12 +56,12 @@ _R = TypeVar("_R")
 
 def thread_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
     """``[fn(x) for x in items]``, on ``threads`` (default :data:`THREADS`) worker threads when
-    there is more than one item (BLAS held to one thread meanwhile)."""
+    there is more than one item."""
     threads = THREADS if threads is None else threads
     work = list(items)
     if threads <= 1 or len(work) < 2:
         return [fn(x) for x in work]
-    with threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(max_workers=min(threads, len(work))) as pool:
+    with ThreadPoolExecutor(max_workers=min(threads, len(work))) as pool:
         return list(pool.map(fn, work))
 
 
