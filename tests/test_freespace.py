@@ -221,3 +221,25 @@ def test_pockets_are_the_empty_voxels_closed_off_from_the_outside() -> None:
     border = np.ones((8, 8, 8), bool)
     border[0, :3, :3] = False  # empty against the box's border: the outside
     assert not mesh.pockets(border).any()
+
+
+def test_references_on_worker_threads_carve_as_one_thread(
+    fat: tuple[np.ndarray, tuple], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The plane sweeps run on worker threads while the next prior depth maps render: the same
+    volume and report as one thread, references in order."""
+    occ, surface = fat
+    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+
+    def run(threads: int) -> tuple[np.ndarray, dict, list[str]]:
+        monkeypatch.setattr(freespace, "THREADS", threads)
+        told: list[str] = []
+        out, report = freespace.carve_free_space(
+            occ, WORLD, surface, frames, FreeSpaceConfig(views=6), grey, lambda f, m: told.append(m)
+        )
+        return out, {k: v for k, v in report.items() if k != "time_s"}, told
+
+    (one, report_one, told_one), (many, report_many, told_many) = run(1), run(3)
+    assert report_one["voxels_carved"] > 100  # the sweeps did carve
+    np.testing.assert_array_equal(one, many)
+    assert report_one == report_many and told_one == told_many

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.scenes import Spheres, TexturedSpheres, ring_cameras
-from worker.pipeline import mesh, refine
+from worker.pipeline import mesh, refine, threadpool
 from worker.pipeline.configs.mesh import MeshConfig, RefineConfig
 from worker.pipeline.mesh import surface_net
 
@@ -195,3 +195,18 @@ def test_an_open_rim_stays_and_fewer_than_two_views_change_nothing(fat_mesh: tup
     one = views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])), 1)
     same, report = refine.refine_surface(vertices, faces, one, RefineConfig(), VOXEL)
     assert np.array_equal(same, vertices) and "skipped" in report
+
+
+def test_chunks_on_worker_threads_refine_as_one_thread(
+    fat_mesh: tuple[np.ndarray, np.ndarray], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The patch scores of many chunks on worker threads give the vertices of one chunk on one thread."""
+    vertices, faces = fat_mesh
+    views = views_of(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])), 8)
+    out = []
+    for threads, chunk in ((1, 1_000_000), (3, 97)):
+        monkeypatch.setattr(threadpool, "THREADS", threads)
+        monkeypatch.setattr(refine, "_CHUNK", chunk)
+        out.append(refine.refine_surface(vertices, faces, views, RefineConfig(), VOXEL)[0])
+    assert np.abs(out[0] - vertices).max() > VOXEL  # it did move them
+    np.testing.assert_array_equal(out[0], out[1])

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from tests.fixtures import arc_scene
 from tests.test_bundle import ring_scene
 from tests.test_sfm_parts import aligned_errors
+from worker.pipeline import threadpool
 from worker.pipeline.sfm import bundle, export, matching, parallel
 from worker.pipeline.sfm.adjust import adjust
 from worker.pipeline.sfm.bundle import BundleLayout, BundleOptions, bundle_adjust, rotations_from_rvecs
@@ -197,7 +198,7 @@ def test_threaded_sift_tracks_equal_one_thread(monkeypatch: pytest.MonkeyPatch) 
     pairs = [(a, b) for a in range(5) for b in range(a + 1, 5)]
 
     def run(threads: int) -> matching.NewTracks:
-        monkeypatch.setattr(matching, "THREADS", threads)
+        monkeypatch.setattr(threadpool, "THREADS", threads)
         return matching.sift_tracks(matching.SiftCache(images.__getitem__), list(range(5)), pairs, max_features=400)
 
     one, two = run(1), run(2)

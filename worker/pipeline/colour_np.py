@@ -54,8 +54,9 @@ def project(
     """(N, 2) pixels (RADIAL model, OpenCV convention) and (N,) camera-frame depths of (N, 3)
     world points (pixels are meaningless where the depth is ≤ 0)."""
     p = points @ pose.R.T + pose.t
-    z = p[:, 2]
-    return camera.project(np.column_stack([p[:, :2], np.where(z > 0, z, 1.0)])), z
+    z = p[:, 2].copy()
+    p[:, 2] = np.where(z > 0, z, 1.0)
+    return camera.project(p), z
 
 
 def rasterise_depth(

@@ -35,13 +35,20 @@ the solid (a wrong depth far behind the surface), or a hollow its filling closed
 references measured a surface across it (the colour test carves stone too). What no reference
 sees confidently keeps the colour test's decision; with no reference at all the volume is
 unchanged.
+
+Each reference's sweep and votes (:func:`reference_votes`) run on a worker thread while this
+thread renders the next prior depth maps (its GL context is this thread's); the votes are added
+in reference order, so the volume is the same as on one thread.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +63,7 @@ from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import FreeSpaceConfig
 from worker.pipeline.mesh import pockets, vertex_normals
 from worker.pipeline.stage_io import read_calibration, read_frames
+from worker.pipeline.threadpool import THREADS
 
 _MIN_STD = 2.0
 """Window standard deviations below this (grey levels; sensor noise) count as this much."""
@@ -81,18 +89,20 @@ class GreyCache:
         self._frames = frames
         self._capacity = capacity if images is None else max(capacity, len(images))
         self._grey: OrderedDict[int, NDArray[np.float32]] = OrderedDict()
+        self._lock = threading.Lock()
         for i, img in enumerate(images or []):
             self._grey[i] = _grey(img)
 
     def __getitem__(self, i: int) -> NDArray[np.float32]:
-        if i in self._grey:
-            self._grey.move_to_end(i)
-            return self._grey[i]
-        image = read_frame(self._frames[i])  # StageError when unreadable or not its camera's size
-        self._grey[i] = _grey(image)
-        while len(self._grey) > self._capacity:
-            self._grey.popitem(last=False)
-        return self._grey[i]
+        with self._lock:  # the references' worker threads share it
+            if i in self._grey:
+                self._grey.move_to_end(i)
+                return self._grey[i]
+            image = read_frame(self._frames[i])  # StageError when unreadable or not its camera's size
+            grey = self._grey[i] = _grey(image)
+            while len(self._grey) > self._capacity:
+                self._grey.popitem(last=False)
+            return grey
 
 
 def _grey(image: NDArray[Any]) -> NDArray[np.float32]:
@@ -255,6 +265,53 @@ def candidate_voxels(occupancy: NDArray[np.bool_], cfg: FreeSpaceConfig) -> tupl
     return solid, np.argwhere(near & ~crop) + lo
 
 
+@dataclass(frozen=True)
+class ReferenceVotes:
+    """What one reference frame's depth map says about the candidate voxels (module docstring,
+    step 4): indices into the candidates of each vote."""
+
+    confident_share: float
+    """Confident pixels over the prior's footprint."""
+    empty: NDArray[np.intp]
+    """(A,) candidates more than ``margin`` voxels in front of the measured depth."""
+    surface: NDArray[np.intp]
+    """(B,) candidates within ``margin`` of it."""
+    behind: NDArray[np.intp]
+    """(C,) candidates behind it within ``fill`` + ``margin``, not hidden behind the carved surface."""
+
+
+def reference_votes(
+    frames: list[View],
+    grey: GreyCache,
+    ref_index: int,
+    partner_index: list[int],
+    prior: NDArray[np.float32],
+    deltas: NDArray[np.float64],
+    cfg: FreeSpaceConfig,
+    points: NDArray[np.float64],
+    voxel: float,
+) -> ReferenceVotes:
+    """The votes of reference ``frames[ref_index]`` on the (N, 3) world ``points`` of the
+    candidate voxels (edge ``voxel``), from its plane sweep (:func:`sweep_depths`, same arguments)."""
+    depth, confident, (x0, y0), d0 = sweep_depths(frames, grey, ref_index, partner_index, prior, deltas, cfg)
+    share = float(confident.sum()) / max(int(np.isfinite(prior).sum()), 1)
+    uv, z = project(frames[ref_index].camera, frames[ref_index].pose, points)
+    px = np.floor(uv + 0.5).astype(np.int64) - np.array([x0, y0])
+    h, w = depth.shape
+    inb = np.flatnonzero((z > 0) & (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < w) & (px[:, 1] < h))
+    inb = inb[confident[px[inb, 1], px[inb, 0]]]
+    zi, measured = z[inb], depth[px[inb, 1], px[inb, 0]]
+    margin, thickness = cfg.margin * voxel, (cfg.fill + cfg.margin) * voxel
+    # behind the measured surface, within reach, and not hidden behind the carved one
+    hidden = zi > d0[px[inb, 1], px[inb, 0]] + voxel
+    return ReferenceVotes(
+        share,
+        inb[zi < measured - margin],
+        inb[np.abs(zi - measured) <= margin],
+        inb[(zi > measured + 0.5 * voxel) & (zi <= measured + thickness) & ~hidden],
+    )
+
+
 def carve_free_space(
     occupancy: NDArray[np.bool_],
     world_from_voxel: NDArray[np.float64],
@@ -279,36 +336,34 @@ def carve_free_space(
     on_surface = np.zeros(len(index), np.int32)
     behind = np.zeros(len(index), np.int32)
     deltas = np.arange(-cfg.nearer, cfg.deeper + 1e-9, cfg.step) * voxel
-    margin, thickness = cfg.margin * voxel, (cfg.fill + cfg.margin) * voxel
     vertices, faces = surface
     sampler, backend = make_sampler(cfg.backend, vertices, faces, vertices, vertex_normals(vertices, faces), 1)
     refs = reference_indices(cfg.views, len(frames)) if len(index) else []
     confident_share: list[float] = []
-    used = 0
+    pending: list[tuple[int, Future[ReferenceVotes]]] = []
+    pool = ThreadPoolExecutor(max_workers=THREADS)
     try:
-        for done, r in enumerate(refs):
-            if progress is not None:
-                progress(done / len(refs), f"stereo depth map {done + 1} of {len(refs)} (frame {r + 1})")
+        # the prior depth maps rendered here (the sampler's GL context is this thread's), each
+        # reference's sweep and votes on a worker thread meanwhile (OpenCV and NumPy's large array
+        # loops release the GIL); the votes added up in reference order: the same as one thread
+        for r in refs:
             partners = partner_indices(r, frames, target, cfg.partner_angles)
             prior = sampler.depth_map(frames[r].camera, frames[r].pose)
-            if len(partners) < 2 or not np.isfinite(prior).any():
-                continue
-            depth, confident, (x0, y0), d0 = sweep_depths(frames, grey, r, partners, prior, deltas, cfg)
-            used += 1
-            confident_share.append(float(confident.sum()) / max(int(np.isfinite(prior).sum()), 1))
-            uv, z = project(frames[r].camera, frames[r].pose, points)
-            px = np.floor(uv + 0.5).astype(np.int64) - np.array([x0, y0])
-            h, w = depth.shape
-            inb = np.flatnonzero((z > 0) & (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < w) & (px[:, 1] < h))
-            inb = inb[confident[px[inb, 1], px[inb, 0]]]
-            zi, measured = z[inb], depth[px[inb, 1], px[inb, 0]]
-            empty[inb[zi < measured - margin]] += 1
-            on_surface[inb[np.abs(zi - measured) <= margin]] += 1
-            # behind the measured surface, within reach, and not hidden behind the carved one
-            hidden = zi > d0[px[inb, 1], px[inb, 0]] + voxel
-            behind[inb[(zi > measured + 0.5 * voxel) & (zi <= measured + thickness) & ~hidden]] += 1
+            if len(partners) >= 2 and np.isfinite(prior).any():
+                job = (frames, grey, r, partners, prior, deltas, cfg, points, voxel)
+                pending.append((r, pool.submit(reference_votes, *job)))
+        for done, (r, future) in enumerate(pending):
+            if progress is not None:
+                progress(done / len(pending), f"stereo depth map {done + 1} of {len(pending)} (frame {r + 1})")
+            votes = future.result()
+            confident_share.append(votes.confident_share)
+            empty[votes.empty] += 1
+            on_surface[votes.surface] += 1
+            behind[votes.behind] += 1
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         sampler.release()
+    used = len(pending)
     n = len(solid)
     carve = (empty[:n] >= cfg.votes) & (empty[:n] > on_surface[:n])
     fill = (behind[n:] >= cfg.fill_votes) & (behind[n:] > empty[n:])

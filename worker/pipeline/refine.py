@@ -36,7 +36,6 @@ refinement of PMVS (Furukawa & Ponce 2010) and the depth search of plane-sweep s
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +52,7 @@ from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import RefineConfig
 from worker.pipeline.mesh import face_edges, vertex_normals
 from worker.pipeline.stage_io import read_calibration, read_frames
+from worker.pipeline.threadpool import thread_map
 
 _MAP_WIDTH = 1024
 """cv2.remap takes maps under 32,767 rows and columns: samples go in rows of this many."""
@@ -84,8 +84,7 @@ def workspace_views(root: Path, count: int) -> list[RefineView] | None:
     if not (root / "calibration").is_dir() or not (root / "frames" / "index.json").is_file():
         return None
     views = select_views(read_frames(root)["frames"], read_calibration(root), count, {}, root / "frames")
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        images = list(pool.map(read_frame, views))
+    images = thread_map(read_frame, views)
     return [RefineView(v.camera, v.pose, img) for v, img in zip(views, images, strict=True)]
 
 
@@ -276,6 +275,31 @@ def best_offsets(
     return best, confidence
 
 
+def scored_offsets(
+    points: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    chosen: NDArray[np.intp],
+    views: list[RefineView],
+    layers: list[NDArray[np.uint8]],
+    offsets: NDArray[np.float64],
+    grid: NDArray[np.float64],
+    min_contrast: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(M,) best offsets and (M,) confidences (:func:`best_offsets` of :func:`offset_scores`, same
+    arguments) of the (M, 3) ``points``, in chunks of :data:`_CHUNK` points (bounding the patch
+    arrays' memory) on worker threads (:func:`~worker.pipeline.threadpool.thread_map`: OpenCV's
+    remap and NumPy's large array loops release the GIL; the same result as one thread)."""
+
+    def score(part: slice) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        found, partners = offset_scores(points[part], normals[part], chosen[part], views, layers, offsets, grid)
+        return best_offsets(found, partners, offsets, min_contrast)
+
+    done = thread_map(score, [slice(start, start + _CHUNK) for start in range(0, len(points), _CHUNK)])
+    if not done:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate([b for b, _ in done]), np.concatenate([c for _, c in done])
+
+
 def smooth_offsets(
     target: NDArray[np.float64], weight: NDArray[np.float64], faces: NDArray[np.integer], smoothing: float
 ) -> NDArray[np.float64]:
@@ -348,11 +372,9 @@ def refine_surface(
         chosen = np.where(np.take_along_axis(cos[reps], order, axis=1) > 0, order, -1)
         t1 = time.perf_counter()
         target, weight = np.zeros(len(v)), np.zeros(len(v))
-        for start in range(0, len(reps), _CHUNK):
-            part = slice(start, start + _CHUNK)
-            idx = reps[part]
-            score, partners = offset_scores(v[idx], normals[idx], chosen[part], views, layers, offsets, grid)
-            target[idx], weight[idx] = best_offsets(score, partners, offsets, cfg.min_contrast)
+        target[reps], weight[reps] = scored_offsets(
+            v[reps], normals[reps], chosen, views, layers, offsets, grid, cfg.min_contrast
+        )
         confident = float(np.mean(weight[reps] > 0.1))
         target[pinned], weight[pinned] = 0.0, _PINNED  # an open rim (the cut on the ground) stays
         t2 = time.perf_counter()

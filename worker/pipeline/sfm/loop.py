@@ -28,8 +28,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.pipeline.sfm.matching import SiftCache, mutual_matches, sift_tracks, thread_map
+from worker.pipeline.sfm.matching import SiftCache, mutual_matches, sift_tracks
 from worker.pipeline.sfm.tracks import TrackTable
+from worker.pipeline.threadpool import thread_map
 from worker.pipeline.track import fit_fundamental
 
 ImageFn = Callable[[int], NDArray[np.uint8]]

@@ -10,21 +10,20 @@ the backward ratio test) from one (N1, N2) distance matrix, about five times fas
 ``cv2.BFMatcher.knnMatch`` calls. The SIFT features of each frame are computed once
 (:class:`SiftCache`) and shared by every pair and every caller that asks for the same number.
 
-The detections and the pairs run on :data:`THREADS` worker threads: OpenCV's SIFT and RANSAC and
-the BLAS product release the GIL, every task has its own SIFT object and counts, and the results
-are gathered in input order, so the matches are the same as one thread's."""
+The detections and the pairs run on worker threads (:mod:`worker.pipeline.threadpool`): OpenCV's
+SIFT and RANSAC and the BLAS product release the GIL, every task has its own SIFT object and
+counts, and the results are gathered in input order, so the matches are the same as one thread's."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
-from typing import TypeVar
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.pipeline.threadpool import thread_map
 from worker.pipeline.track import (
     MIN_RANSAC_POINTS,
     SIFT_MAX_FEATURES,
@@ -47,22 +46,6 @@ CLAHE_CLIP = 3.0
 """Clip limit of the local histogram equalisation before SIFT."""
 _ROW_BLOCK = 2048
 """Rows of the distance matrix computed at once (bounds its memory to ``_ROW_BLOCK × N2`` floats)."""
-THREADS = 2
-"""Worker threads of the SIFT detections and the pair matching (the machine's cores; 1: inline)."""
-
-_T = TypeVar("_T")
-_R = TypeVar("_R")
-
-
-def thread_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
-    """``[fn(x) for x in items]``, on ``threads`` (default :data:`THREADS`) worker threads when
-    there is more than one item."""
-    threads = THREADS if threads is None else threads
-    work = list(items)
-    if threads <= 1 or len(work) < 2:
-        return [fn(x) for x in work]
-    with ThreadPoolExecutor(max_workers=min(threads, len(work))) as pool:
-        return list(pool.map(fn, work))
 
 
 def _two_best(
@@ -202,7 +185,8 @@ class SiftCache:
 
     def prefetch(self, frames: Sequence[int], max_features: int, threads: int | None = None) -> None:
         """Detect the features of ``frames`` not computed yet, on ``threads`` (default
-        :data:`THREADS`) worker threads (each frame read and equalised on its task's thread too)."""
+        :data:`~worker.pipeline.threadpool.THREADS`) worker threads (each frame read and equalised
+        on its task's thread too)."""
         n = int(max_features)
         todo = [f for f in dict.fromkeys(int(f) for f in frames) if (f, n) not in self._store]
 
