@@ -12,7 +12,7 @@ import pytest
 from scipy import ndimage
 
 from tests.scenes import Spheres, TexturedSpheres, ring_cameras
-from worker.pipeline import freespace, mesh
+from worker.pipeline import freespace, mesh, threadpool
 from worker.pipeline.colour import View
 from worker.pipeline.configs.mesh import FreeSpaceConfig, MeshConfig
 from worker.pipeline.runner import StageError
@@ -223,23 +223,59 @@ def test_pockets_are_the_empty_voxels_closed_off_from_the_outside() -> None:
     assert not mesh.pockets(border).any()
 
 
-def test_references_on_worker_threads_carve_as_one_thread(
-    fat: tuple[np.ndarray, tuple], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The plane sweeps run on worker threads while the next prior depth maps render: the same
-    volume and report as one thread, references in order."""
-    occ, surface = fat
-    frames, grey = _scene_frames(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])))
+def _frames_on_disk(scene: Spheres, folder: Path) -> list[View]:
+    """The ring frames of :func:`_scene_frames`, written as PNG files (read back by the cache)."""
+    import cv2
 
-    def run(threads: int) -> tuple[np.ndarray, dict, list[str]]:
-        monkeypatch.setattr(freespace, "THREADS", threads)
+    camera, poses = ring_cameras(FRAMES)
+    frames = []
+    for k, p in enumerate(poses):
+        cv2.imwrite(str(folder / p.name), scene.render(camera, p))
+        frames.append(View(k, folder / p.name, camera, p, np.ones(3)))
+    return frames
+
+
+def test_references_on_worker_threads_carve_as_one_thread(
+    fat: tuple[np.ndarray, tuple], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The plane sweeps on three worker threads while the next priors render, their frames read
+    from files through a cache smaller than the frames in flight: the same volume, report and
+    progress messages as one thread from frames in memory."""
+    occ, surface = fat
+    scene = TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS]))
+    cfg = FreeSpaceConfig(views=6)
+
+    def run(threads: int, grey: freespace.GreyCache) -> tuple[np.ndarray, dict, list[str]]:
+        monkeypatch.setattr(threadpool, "THREADS", threads)
         told: list[str] = []
-        out, report = freespace.carve_free_space(
-            occ, WORLD, surface, frames, FreeSpaceConfig(views=6), grey, lambda f, m: told.append(m)
-        )
+        out, report = freespace.carve_free_space(occ, WORLD, surface, frames, cfg, grey, lambda f, m: told.append(m))
         return out, {k: v for k, v in report.items() if k != "time_s"}, told
 
-    (one, report_one, told_one), (many, report_many, told_many) = run(1), run(3)
-    assert report_one["voxels_carved"] > 100  # the sweeps did carve
+    frames, in_memory = _scene_frames(scene)
+    one, report_one, told_one = run(1, in_memory)
+    many, report_many, told_many = run(3, freespace.GreyCache(_frames_on_disk(scene, tmp_path), capacity=3))
+    assert report_one["voxels_carved"] > 100 and report_one["references"] == 6  # the sweeps did carve
     np.testing.assert_array_equal(one, many)
-    assert report_one == report_many and told_one == told_many
+    assert report_one == report_many
+    assert (
+        told_one
+        == told_many
+        == [f"stereo depth map {k + 1} of 6 (frame {r + 1})" for k, r in enumerate([0, 9, 18, 26, 35, 44])]
+    )
+
+
+def test_an_unreadable_frame_on_a_worker_thread_stops_the_carving(
+    fat: tuple[np.ndarray, tuple], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """A frame that cannot be read in a worker thread's sweep raises the StageError that the mesh
+    stage turns into a skipped step, and no worker thread is left running."""
+    import threading
+
+    occ, surface = fat
+    frames = _frames_on_disk(TexturedSpheres(np.zeros((1, 3)), np.array([RADIUS])), tmp_path)
+    frames[9].file.unlink()  # the second reference, read by its sweep on a worker thread
+    monkeypatch.setattr(threadpool, "THREADS", 3)
+    before = threading.active_count()
+    with pytest.raises(StageError, match="cannot read frame"):
+        freespace.carve_free_space(occ, WORLD, surface, frames, FreeSpaceConfig(views=6), freespace.GreyCache(frames))
+    assert threading.active_count() == before

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -57,13 +57,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from worker.pipeline import threadpool
 from worker.pipeline.colmap_io import CameraModel
 from worker.pipeline.colour import View, make_sampler, read_frame, select_views
 from worker.pipeline.colour_np import project
 from worker.pipeline.configs.mesh import FreeSpaceConfig
 from worker.pipeline.mesh import pockets, vertex_normals
 from worker.pipeline.stage_io import read_calibration, read_frames
-from worker.pipeline.threadpool import THREADS
 
 _MIN_STD = 2.0
 """Window standard deviations below this (grey levels; sensor noise) count as this much."""
@@ -98,11 +98,14 @@ class GreyCache:
             if i in self._grey:
                 self._grey.move_to_end(i)
                 return self._grey[i]
-            image = read_frame(self._frames[i])  # StageError when unreadable or not its camera's size
-            grey = self._grey[i] = _grey(image)
+        # decoded outside the lock (two threads may both decode a frame: the same pixels)
+        grey = _grey(read_frame(self._frames[i]))  # StageError when unreadable or not its camera's size
+        with self._lock:
+            self._grey[i] = grey
+            self._grey.move_to_end(i)
             while len(self._grey) > self._capacity:
                 self._grey.popitem(last=False)
-            return grey
+        return grey
 
 
 def _grey(image: NDArray[Any]) -> NDArray[np.float32]:
@@ -207,6 +210,7 @@ def sweep_depths(
     h, w = d0.shape
     rays = pixel_rays(ref.camera, x0, y0, x1, y1).reshape(-1, 3)
     image = np.ascontiguousarray(grey[ref_index][y0:y1, x0:x1])
+    others = {j: grey[j] for j in partner_index}  # once per sweep, not per depth
     mean_i = _box(image, cfg.window)
     std_i = np.sqrt(np.maximum(_box(image * image, cfg.window) - mean_i * mean_i, _MIN_STD**2))
     scores = np.full((len(deltas), h, w), -2.0, np.float32)
@@ -222,7 +226,7 @@ def sweep_depths(
         count = np.zeros((h, w), np.float32)
         for j, (ray_in, t_in) in zip(partner_index, moves, strict=True):
             mx, my = pixel_maps(frames[j].camera, ray_in, t_in, depth)
-            other = cv2.remap(grey[j], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            other = cv2.remap(others[j], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
             inside = _box((other >= 0).astype(np.float32), cfg.window) > 0.999
             other = np.maximum(other, 0.0)
             mean_o = _box(other, cfg.window)
@@ -340,30 +344,38 @@ def carve_free_space(
     sampler, backend = make_sampler(cfg.backend, vertices, faces, vertices, vertex_normals(vertices, faces), 1)
     refs = reference_indices(cfg.views, len(frames)) if len(index) else []
     confident_share: list[float] = []
-    pending: list[tuple[int, Future[ReferenceVotes]]] = []
-    pool = ThreadPoolExecutor(max_workers=THREADS)
+    used = 0
+    threads = max(1, threadpool.THREADS)
+    pending: deque[Future[ReferenceVotes]] = deque()  # at most `threads` + 1 in flight
+
+    def add_votes() -> None:
+        votes = pending.popleft().result()
+        confident_share.append(votes.confident_share)
+        empty[votes.empty] += 1
+        on_surface[votes.surface] += 1
+        behind[votes.behind] += 1
+
+    pool = ThreadPoolExecutor(max_workers=threads)
     try:
         # the prior depth maps rendered here (the sampler's GL context is this thread's), each
         # reference's sweep and votes on a worker thread meanwhile (OpenCV and NumPy's large array
         # loops release the GIL); the votes added up in reference order: the same as one thread
-        for r in refs:
+        for done, r in enumerate(refs):
+            if progress is not None:
+                progress(done / len(refs), f"stereo depth map {done + 1} of {len(refs)} (frame {r + 1})")
             partners = partner_indices(r, frames, target, cfg.partner_angles)
             prior = sampler.depth_map(frames[r].camera, frames[r].pose)
-            if len(partners) >= 2 and np.isfinite(prior).any():
-                job = (frames, grey, r, partners, prior, deltas, cfg, points, voxel)
-                pending.append((r, pool.submit(reference_votes, *job)))
-        for done, (r, future) in enumerate(pending):
-            if progress is not None:
-                progress(done / len(pending), f"stereo depth map {done + 1} of {len(pending)} (frame {r + 1})")
-            votes = future.result()
-            confident_share.append(votes.confident_share)
-            empty[votes.empty] += 1
-            on_surface[votes.surface] += 1
-            behind[votes.behind] += 1
+            if len(partners) < 2 or not np.isfinite(prior).any():
+                continue
+            used += 1
+            pending.append(pool.submit(reference_votes, frames, grey, r, partners, prior, deltas, cfg, points, voxel))
+            while len(pending) > threads:
+                add_votes()
+        while pending:
+            add_votes()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         sampler.release()
-    used = len(pending)
     n = len(solid)
     carve = (empty[:n] >= cfg.votes) & (empty[:n] > on_surface[:n])
     fill = (behind[n:] >= cfg.fill_votes) & (behind[n:] > empty[n:])

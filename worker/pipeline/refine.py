@@ -64,8 +64,9 @@ _PINNED = 100.0
 _REACH_EDGES = 8.0
 """How far (mesh edges) the smoothing carries a confident vertex's offset into unconfident ones."""
 _CHUNK = 4000
-"""Vertices scored at once (memory: chunk × views × offsets × patch² × 3 float32, ~85 MB with
-the defaults, and as much again for the samples as they are read)."""
+"""Vertices scored at once by one worker thread (memory: chunk × views × offsets × patch² × 3
+float32, ~85 MB with the defaults, and as much again for the samples as they are read; times
+:data:`~worker.pipeline.threadpool.THREADS` chunks in flight)."""
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,10 @@ _R = TypeVar("_R")
 
 
 THREADS = max(1, min(4, cores()))
-"""Worker threads of :func:`thread_map`: the usable cores, at most 4 (each in-flight item holds
-its own images and score arrays); 1 runs everything inline."""
+"""Worker threads: the CPUs this process may run on (its affinity mask, not a container's CPU
+quota), at most 4 (each item in flight holds its own images and score arrays). Read at call
+time, so setting it takes effect at once. With 1, :func:`thread_map` runs inline; the free-space
+carving still sweeps on one worker thread beside its rendering."""
 
 
 def thread_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None = None) -> list[_R]:
@@ -32,5 +34,8 @@ def thread_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int | None 
     work = list(items)
     if threads <= 1 or len(work) < 2:
         return [fn(x) for x in work]
-    with ThreadPoolExecutor(max_workers=min(threads, len(work))) as pool:
+    pool = ThreadPoolExecutor(max_workers=min(threads, len(work)))
+    try:
         return list(pool.map(fn, work))
+    finally:  # after a failure the items not started yet are dropped, not run
+        pool.shutdown(wait=True, cancel_futures=True)
