@@ -344,9 +344,25 @@ def test_focal_search_on_two_processes_equals_one(monkeypatch: pytest.MonkeyPatc
     one = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=1)
     delivered = _delivered(monkeypatch)
     two = search_focal(table, list(range(6)), w, h, GrowOptions(), processes=2)
-    assert delivered == [3]  # the child computed half of the six trials
+    assert delivered == [2]  # the child computed half of the four inner trials; the outer one ran here
     assert one == two
     assert abs(one.focal_px / scene.params[0] - 1) < 0.25  # the grid (0.6 … 8.5 widths) brackets 800 px
+    # 800 px lies below the inner values (1 … 5 widths of 1000 px): the search went out to 0.6, not to 8.5
+    assert [round(f) for f, _ in one.tried] == [600, 1000, 1700, 2900, 5000]
+
+
+def test_focal_search_goes_out_while_the_best_is_at_its_edge() -> None:
+    """A near-orthographic camera (6000 px for 1000 px, past the inner grid values): the search
+    adds the outer values one at a time on the side of the lowest cost, and stops there with
+    the minimum bracketed by higher costs."""
+    scene = arc_scene(n_frames=6, step_deg=5.0, n_points=300, seed=5, focal=6000.0)
+    w, h = scene.size
+    found = search_focal(scene.tracks(0.5, seed=5), list(range(6)), w, h, GrowOptions())
+    assert [round(f) for f, _ in found.tried] == [1000, 1700, 2900, 5000, 8500]
+    costs = [c for _, c in found.tried]
+    best = costs.index(min(costs))
+    assert 0 < best < len(costs) - 1  # bracketed
+    assert abs(found.focal_px / 6000.0 - 1) < 0.3
 
 
 def test_parallel_fragments_start_from_the_first_and_do_not_depend_on_processes(

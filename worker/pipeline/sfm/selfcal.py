@@ -6,9 +6,10 @@
   for each focal length of a logarithmic grid (0.6–8.5 image widths, covering fields of view from
   90° down to the near-orthographic 7° of the Middlebury dino), with f held, and scored by the
   truncated quadratic reprojection cost over *all* its observations (an observation left out of
-  the reconstruction costs the truncation, so a guess cannot win by rejecting data). A parabola
-  through the best grid value and its neighbours in log f refines the minimum; bundle adjustment
-  with f free then takes it from there.
+  the reconstruction costs the truncation, so a guess cannot win by rejecting data). The four
+  inner grid values are tried first, an outer one only while the best cost lies at the edge of
+  those tried. A parabola through the best grid value and its neighbours in log f refines the
+  minimum; bundle adjustment with f free then takes it from there.
 * **Radial distortion.** k1 (then k2) is added to the final adjustment only where the data can
   determine it: the field of view must be wide enough for the distortion to be distinguishable from
   a change of focal length (the normalised image radius ``r_max = half diagonal / f`` at least
@@ -71,7 +72,7 @@ class FocalSearch:
     frames: tuple[int, ...]
     """Key-frames the search reconstructed."""
     tried: tuple[tuple[float, float], ...]
-    """(focal px, truncated cost px²) of every grid value."""
+    """(focal px, truncated cost px²) of every grid value tried, in grid order."""
 
 
 def search_focal(
@@ -86,7 +87,9 @@ def search_focal(
 ) -> FocalSearch:
     """Best focal length for reconstructing ``frames`` (see the module docstring); the grid's
     trials are independent and run on ``processes`` processes (``sfm/parallel.py``: the same
-    result as one)."""
+    result as one). The inner grid values are tried first and the outer ones only while the
+    lowest cost lies at the edge of those tried, so the minimum is always bracketed by higher
+    costs (or at the grid's end) — the full grid's answer wherever the cost has one minimum."""
     side = float(max(width, height))
     held = replace(opts, refine=frozenset(), local_nfev=4, final_nfev=15, ftol=1e-4)
 
@@ -95,7 +98,26 @@ def search_focal(
         return truncated_cost(table, res.recon, frames, tau_px) if res is not None else float(tau_px**2)
 
     focals = [ratio * side for ratio in grid]
-    tried = list(zip(focals, fork_map(trial, focals, processes), strict=True))
+    cost: dict[int, float] = {}
+
+    def evaluate(indices: Sequence[int]) -> None:
+        cost.update(zip(indices, fork_map(trial, [focals[k] for k in indices], processes), strict=True))
+
+    # bracketing: the grid's inner values first, then outward one value at a time while the
+    # lowest cost sits at the edge of those tried (the outer values are the unlikely extremes)
+    lo, hi = (1, len(focals) - 2) if len(focals) >= 4 else (0, len(focals) - 1)
+    evaluate(range(lo, hi + 1))
+    while True:
+        first = min(cost, key=lambda k: (cost[k], k))  # the lowest index among equal costs, as argmin
+        if first == lo and lo > 0:
+            lo -= 1
+            evaluate([lo])
+        elif first == hi and hi < len(focals) - 1:
+            hi += 1
+            evaluate([hi])
+        else:
+            break
+    tried = [(focals[k], cost[k]) for k in range(lo, hi + 1)]
     costs = np.array([c for _, c in tried])
     i = int(np.argmin(costs))
     best = tried[i][0]
