@@ -42,6 +42,7 @@ Sweeps repeat until one carves nothing (or ``max_sweeps``). The per-slice kernel
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -220,7 +221,8 @@ def run_sweeps(
     log = SweepLog(axis=axis)
     direction = 1
     solid = backend.solid_count() if min_carved_fraction > 0 else 0
-    round_low: list[bool] = []
+    window = 2 if alternate else 1  # the sweeps of a round
+    round_low: deque[bool] = deque(maxlen=window)  # whether each carved under the fraction
     for n in range(max_sweeps):
         t0 = time.perf_counter()
         if n == 0 or not alternate:
@@ -241,8 +243,8 @@ def run_sweeps(
         if n_carved == 0:
             log.converged = True
             break
-        round_low = [*round_low, n_carved < min_carved_fraction * solid][-(2 if alternate else 1) :]
-        if len(round_low) == (2 if alternate else 1) and all(round_low):
+        round_low.append(n_carved < min_carved_fraction * solid)
+        if len(round_low) == window and all(round_low):
             log.converged = True
             log.stopped_early = True
             break

@@ -119,7 +119,7 @@ def search_focal(
             break
     tried = [(focals[k], cost[k]) for k in range(lo, hi + 1)]
     costs = np.array([c for _, c in tried])
-    i = int(np.argmin(costs))
+    i = first - lo  # the lowest cost, bracketed unless at the grid's end
     best = tried[i][0]
     if 0 < i < len(tried) - 1:  # parabola through three neighbours in log f
         x = np.log([tried[i - 1][0], tried[i][0], tried[i + 1][0]])
