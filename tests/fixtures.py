@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
+    from worker.pipeline.sfm.reconstruction import Reconstruction
     from worker.pipeline.sfm.tracks import TrackTable
 
 
@@ -251,3 +252,43 @@ def arc_scene(
     w, h = size
     params = np.array([focal, (w - 1) / 2.0, (h - 1) / 2.0, *k])
     return SfmScene(params, R, t, rng.uniform(-half_width, half_width, (n_points, 3)), size)
+
+
+ORBIT_SIZE = (1000, 750)
+"""Image size of :func:`rising_orbit`."""
+
+
+def rising_orbit(
+    offset_px: tuple[float, float], focal: float = 800.0, radius: float = 6.0, k: tuple[float, float] = (0.0, 0.0)
+) -> SfmScene:
+    """A closed orbit of 36 views 10° apart, rising and falling by ±radius/6 about a height of
+    radius/4 (at one height the vertical principal point trades against the common tilt), looking
+    at points in a 3 × 3 × 3 cube, the principal point ``offset_px`` (dx, dy) from the image centre,
+    radial distortion ``k`` (k1, k2); images :data:`ORBIT_SIZE`."""
+    a = np.deg2rad(10.0 * np.arange(36))
+    height = radius * (0.25 + np.sin(2.0 * a) / 6.0)
+    centres = np.stack([radius * np.cos(a), radius * np.sin(a), height], axis=1)
+    R = look_at(centres, np.zeros(3))
+    t = -np.einsum("fij,fj->fi", R, centres)
+    points = np.random.default_rng(3).uniform(-1.5, 1.5, (400, 3))
+    centre = np.array([(ORBIT_SIZE[0] - 1) / 2.0, (ORBIT_SIZE[1] - 1) / 2.0])
+    params = np.array([focal, *(centre + np.asarray(offset_px)), *k])
+    return SfmScene(params, R, t, points, ORBIT_SIZE)
+
+
+def centred_start(scene: SfmScene, table: TrackTable) -> Reconstruction:
+    """The true reconstruction with the principal point moved to the image centre and no radial
+    distortion, then adjusted with f free (what the calibration has before its principal-point and
+    distortion rules run)."""
+    from worker.pipeline.sfm.adjust import adjust
+    from worker.pipeline.sfm.reconstruction import Reconstruction
+
+    recon = Reconstruction.empty(table, scene.params)
+    for f in range(scene.n_frames):
+        recon.set_pose(f, scene.R[f], scene.t[f])
+    recon.points[:] = scene.points
+    recon.has_point[:] = True
+    w, h = scene.size
+    recon.params[1:] = [(w - 1) / 2.0, (h - 1) / 2.0, 0.0, 0.0]
+    adjust(table, recon, None, refine=frozenset({"f"}), fixed_frames=[0], max_nfev=60)
+    return recon

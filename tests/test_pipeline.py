@@ -202,3 +202,40 @@ print(sorted(m for m in BLOCKED if m in sys.modules))
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "[]"
+
+
+def test_a_worker_pool_process_imports_every_stage_module() -> None:
+    """A Celery pool process imports every stage's module when it starts (``worker_process_init``,
+    ``worker.tasks``), so that no job waits for them; a stage whose module does not import is
+    logged, not raised (its stage fails with the error when it runs). A child process sends the
+    signal with one stage's module made unimportable."""
+    import subprocess
+    import sys
+
+    code = """
+import logging, sys
+from celery.signals import worker_process_init
+import worker.tasks
+from worker.pipeline.registry import STAGES
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == "worker.pipeline.export":
+            raise ImportError("blocked for the test")
+        return None
+sys.meta_path.insert(0, Block())
+logging.basicConfig(level=logging.ERROR, stream=sys.stdout, format="LOGGED %(message)s")
+before = sorted(s.target.split(":")[0] for s in STAGES if s.target.split(":")[0] in sys.modules)
+worker_process_init.send(sender=None)
+after = sorted(s.target.split(":")[0] for s in STAGES if s.target.split(":")[0] in sys.modules)
+print("BEFORE", before)
+print("AFTER", after)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    modules = sorted(s.target.split(":")[0] for s in STAGES)
+    assert "BEFORE []" in lines, done.stdout
+    assert f"AFTER {sorted(m for m in modules if m != 'worker.pipeline.export')}" in lines, done.stdout
+    assert any(
+        line.startswith("LOGGED stage export: its module worker.pipeline.export:run does not import") for line in lines
+    )

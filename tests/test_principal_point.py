@@ -14,41 +14,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.fixtures import SfmScene, look_at
+from tests.fixtures import ORBIT_SIZE as SIZE
+from tests.fixtures import centred_start
+from tests.fixtures import rising_orbit as orbit
 from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.selfcal import choose_principal_point
-from worker.pipeline.sfm.tracks import TrackTable
 
-SIZE = (1000, 750)
 CENTRE = np.array([(SIZE[0] - 1) / 2.0, (SIZE[1] - 1) / 2.0])
-
-
-def orbit(offset_px: tuple[float, float], focal: float = 800.0, radius: float = 6.0) -> SfmScene:
-    """A closed orbit of 36 views 10° apart, rising and falling by ±radius/6 about a height of
-    radius/4 (at one height the vertical principal point trades against the common tilt), looking
-    at points in a 3 × 3 × 3 cube, the principal point ``offset_px`` (dx, dy) from the image centre."""
-    a = np.deg2rad(10.0 * np.arange(36))
-    height = radius * (0.25 + np.sin(2.0 * a) / 6.0)
-    centres = np.stack([radius * np.cos(a), radius * np.sin(a), height], axis=1)
-    R = look_at(centres, np.zeros(3))
-    t = -np.einsum("fij,fj->fi", R, centres)
-    points = np.random.default_rng(3).uniform(-1.5, 1.5, (400, 3))
-    params = np.array([focal, *(CENTRE + np.asarray(offset_px)), 0.0, 0.0])
-    return SfmScene(params, R, t, points, SIZE)
-
-
-def centred_start(scene: SfmScene, table: TrackTable) -> Reconstruction:
-    """The true reconstruction with the principal point moved to the image centre, then adjusted
-    with f free (what the calibration has before the rule runs)."""
-    recon = Reconstruction.empty(table, scene.params)
-    for f in range(scene.n_frames):
-        recon.set_pose(f, scene.R[f], scene.t[f])
-    recon.points[:] = scene.points
-    recon.has_point[:] = True
-    recon.params[1:3] = CENTRE
-    adjust(table, recon, None, refine=frozenset({"f"}), fixed_frames=[0], max_nfev=60)
-    return recon
 
 
 def test_off_centre_principal_point_is_recovered() -> None:

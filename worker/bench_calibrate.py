@@ -6,7 +6,9 @@ and the worker run), then the estimated cameras compared with the true ones:
   :func:`worker.pipeline.evaluate.compare_poses`), then per frame the rotation difference (deg)
   and the centre difference as % of the mean distance of the true centres from their centroid;
 - the focal error (%) against the true focal length (the mean of fx and fy, as the import does);
-- registered / total frames, mean reprojection error after the final adjustment, wall times.
+- registered / total frames, mean reprojection error after the final adjustment, wall times (the
+  stage's module imported first, as in a worker's pool process and as pycolmap is:
+  :func:`import_stage`; the import's own time is ``calibrate_import_s`` in the JSON).
 
 Ground truth is matched to frames the way ``--cameras`` imports it
 (:func:`worker.pipeline.camera_import.match_cameras`): by name for image sets, by the frame number
@@ -60,6 +62,7 @@ from worker.pipeline.crosscheck import (
 )
 from worker.pipeline.evaluate import compare_poses, focal_error, poses_by_name
 from worker.pipeline.inputs import import_source
+from worker.pipeline.registry import get_stage
 from worker.pipeline.runner import StageError, run_stage
 from worker.pipeline.sfm.parallel import children_cpu_s
 from worker.pipeline.workspace import Workspace, read_json
@@ -308,6 +311,17 @@ def machine_speed(repeats: int = 3) -> dict[str, Any]:
 # one case
 
 
+def import_stage() -> float:
+    """Import the calibrate stage's module (SciPy's linear algebra and rotations, the ``sfm``
+    package) and return the seconds it took. The stage is then timed as a worker's pool process
+    runs it, its modules imported when the process started (``worker.tasks``), and as pycolmap's
+    runs are timed, ``pycolmap`` imported with this module; the import is reported on its own
+    (``calibrate_import_s``): a process's first job would pay it once."""
+    t0 = time.perf_counter()
+    get_stage("calibrate").load()
+    return round(time.perf_counter() - t0, 3)
+
+
 def calibrate_ours(root: Path, truth: Path, options: JobOptions) -> dict[str, Any]:
     """Our calibrate stage on the workspace ``root`` (ingest and track done), evaluated."""
     t0 = time.perf_counter()
@@ -448,6 +462,7 @@ def main() -> int:
             pycolmap.config()  # the flags' ranges, checked before the first case runs
         except ValueError as e:
             parser.error(f"--pycolmap-max-frames / --pycolmap-max-features: {e}")
+    import_s = import_stage()
     speed = machine_speed()
     results: list[dict[str, Any]] = []
     for case in CASES:
@@ -460,8 +475,8 @@ def main() -> int:
         skip = ("timings_s", "timings_cpu_s", "failures", "pycolmap")
         print(json.dumps({k: v for k, v in results[-1].items() if k not in skip}), flush=True)
     print_table(results)
-    print(f"machine speed: {json.dumps(speed)}")
-    extra: dict[str, Any] = {"machine_speed": speed}
+    print(f"machine speed: {json.dumps(speed)}; the calibrate stage's import (not in cal s): {import_s} s")
+    extra: dict[str, Any] = {"machine_speed": speed, "calibrate_import_s": import_s}
     if pycolmap is not None:
         extra["pycolmap"] = {"max_frames": pycolmap.max_frames, "max_features": pycolmap.max_features}
     write_results(args.out, results, note="2-core machine shared with other jobs: times are pessimistic", **extra)

@@ -46,6 +46,8 @@ def make_app(settings: Settings | None = None) -> Celery:
         task_default_queue="apadana",
         worker_send_task_events=False,
         worker_enable_remote_control=not settings.embedded_broker,
+        # a pool process imports every stage module before it reports ready (worker.tasks)
+        worker_proc_alive_timeout=60.0,
     )
     return app
 

@@ -12,13 +12,14 @@ import time
 from pathlib import Path
 
 from celery import chain
+from celery.signals import worker_process_init
 
 from backend import store
 from backend.db import session_scope
 from backend.settings import get_settings
 from worker.celery_app import app
 from worker.pipeline.configs import JobOptions
-from worker.pipeline.registry import stage_slice
+from worker.pipeline.registry import STAGES, stage_slice
 from worker.pipeline.runner import StageError, run_stage
 
 log = logging.getLogger(__name__)
@@ -55,6 +56,19 @@ def _failpoint(stage: str) -> None:
     process in that stage, as the kernel's OOM killer would."""
     if get_settings().failpoint == f"kill:{stage}":
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+@worker_process_init.connect
+def import_stage_modules(**_: object) -> None:
+    """Each pool process imports every stage's module as it starts (OpenCV, SciPy, pycolmap,
+    moderngl: ~1.3 s in all here), so that no job waits for them: a fresh process's first
+    calibration otherwise ran ~0.3 s longer than the next ones. A module that does not import is
+    logged and left to its stage, which then fails with the same error."""
+    for stage in STAGES:
+        try:
+            stage.load()
+        except Exception:
+            log.exception("stage %s: its module %s does not import", stage.name, stage.target)
 
 
 @app.task(name="apadana.run_stage", bind=True)

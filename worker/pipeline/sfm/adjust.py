@@ -17,6 +17,7 @@ from worker.pipeline.sfm.bundle import (
     IntrinsicsCovariance,
     bundle_adjust,
     intrinsics_covariance,
+    predicted_decrease,
 )
 from worker.pipeline.sfm.reconstruction import Reconstruction
 from worker.pipeline.sfm.tracks import TrackTable
@@ -173,6 +174,36 @@ def intrinsics_uncertainty(
         return intrinsics_covariance(built.problem, options)
     except ValueError:
         return None
+
+
+def score_gain(
+    table: TrackTable,
+    recon: Reconstruction,
+    refine: frozenset[str],
+    fixed_frames: Iterable[int] = (),
+    loss_scale_px: float = 1.0,
+    k_bound: float = 0.5,
+) -> float | None:
+    """The fraction of the robust cost of the adjusted ``recon`` (every registered frame, the gauge
+    of :func:`adjust` with ``fixed_frames``) that freeing the intrinsics named in ``refine`` could
+    remove, to second order: the score test of
+    :func:`~worker.pipeline.sfm.bundle.predicted_decrease`, one linearisation instead of an
+    adjustment. None without observations or when the normal equations are singular."""
+    built = _problem(table, recon, None, fixed_frames, None)
+    if built is None:
+        return None
+    options = BundleOptions(
+        refine=frozenset(refine),
+        fixed_cameras=built.fixed,
+        loss="huber",
+        loss_scale_px=loss_scale_px,
+        k_bounds=k_bound,
+    )
+    try:
+        cost, decrease = predicted_decrease(built.problem, options)
+    except ValueError:
+        return None
+    return decrease / cost if cost > 0 else None
 
 
 def reject_outliers(

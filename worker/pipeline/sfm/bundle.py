@@ -971,3 +971,19 @@ def intrinsics_covariance(problem: BundleProblem, options: BundleOptions = Bundl
     sigma2 = float(np.sum(rob.weight * np.sum(lin.e * lin.e, axis=1))) / dof
     names = tuple(INTRINSICS[i] for i in lay.free_intrinsics)
     return IntrinsicsCovariance(names, sigma2 * 0.5 * (block + block.T), float(np.sqrt(sigma2)))
+
+
+def predicted_decrease(problem: BundleProblem, options: BundleOptions = BundleOptions()) -> tuple[float, float]:
+    """The robust cost at ``problem``'s current state and the decrease of it that one Gauss–Newton
+    step over the parameters of ``options`` predicts (the step of the model ``Σ ρ' JᵀJ``, nearly
+    undamped: :data:`_COVARIANCE_DAMPING`). At the optimum of a problem with fewer parameters it is
+    the score (Lagrange multiplier) test of the extra ones (Rao 1948; Buse, *The American
+    Statistician* 1982): how much freeing them could lower the cost, to second order, without the
+    adjustment itself. Raises ValueError when the normal equations are singular."""
+    lay = BundleLayout(problem, options)
+    lin = lay.linearise(lay.x0)
+    rob = _robust(options.loss, lin.e, float(options.loss_scale_px) ** 2)
+    normal = _NormalEquations(lay, lin, rob)
+    if normal.solve(_COVARIANCE_DAMPING, np.ones(lay.n_camera_side, dtype=bool)) is None:
+        raise ValueError("the normal equations are singular at this state")
+    return float(rob.cost), float(normal.solved_decrease)

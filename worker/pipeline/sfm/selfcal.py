@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty
+from worker.pipeline.sfm.adjust import adjust, intrinsics_uncertainty, score_gain
 from worker.pipeline.sfm.camera import default_params
 from worker.pipeline.sfm.incremental import GrowOptions, grow
 from worker.pipeline.sfm.parallel import fork_map
@@ -135,6 +135,11 @@ def search_focal(
 K_BOUND = 0.5
 """Bound on |k1|, |k2| in every adjustment."""
 
+SCORE_MARGIN = 3.0
+"""A radial term's trial adjustment is skipped when the score test (:func:`score_gain`) predicts
+less than 1/``SCORE_MARGIN`` of the cost decrease its RMSE-gain rule needs (templeRing: 0.67 %
+predicted, 0.64 % found by the trial, 3.96 % needed)."""
+
 
 @dataclass
 class DistortionChoice:
@@ -178,7 +183,11 @@ def choose_distortion(
     (``auto``, ``none``, ``k1``, ``k1k2``) and the data allow (see the module docstring): in
     ``auto`` a term is kept when the normalised image radius is large enough, it lowers the RMSE
     by at least ``min_gain`` (relative) and it does not sit at its bound ``K_BOUND``. Each trial
-    adjustment stops after ``max_nfev`` steps or a relative cost decrease below ``ftol``."""
+    adjustment stops after ``max_nfev`` steps or a relative cost decrease below ``ftol``; it is not
+    run where the score test at the current optimum (:func:`~worker.pipeline.sfm.adjust.score_gain`,
+    one linearisation) predicts less than 1/:data:`SCORE_MARGIN` of the decrease that ``min_gain``
+    needs: the term is then rejected without it (on distortion-free footage the trial was a third
+    of a second of adjustment for a known "no")."""
     r_max = image_radius(width, height, float(recon.params[0]))
     fov = float(np.degrees(2 * np.arctan(r_max)))
     if mode == "none":
@@ -203,6 +212,14 @@ def choose_distortion(
     for term, min_radius in (("k1", min_radius_k1), ("k2", min_radius_k2)):
         if r_max < min_radius:
             notes.append(f"{term} not tried (half-diagonal/f = {r_max:.3f} < {min_radius})")
+            break
+        needed = 1.0 - (1.0 - min_gain) ** 2  # the cost decrease (∝ RMSE²) of a min_gain RMSE gain
+        score = score_gain(table, current, refine | accepted | {term}, [gauge], k_bound=K_BOUND)
+        if score is not None and score < needed / SCORE_MARGIN:
+            notes.append(
+                f"{term} not tried: the score test predicts a {score:.2%} lower cost, under 1/{SCORE_MARGIN:g} of the "
+                f"{needed:.2%} that a {min_gain:.0%} RMSE gain needs"
+            )
             break
         trial = current.copy()
         adjust(
