@@ -7,7 +7,10 @@ orbits with known distortion.
 * on distortion-free views the rule rejects k1 by the score test alone: no trial adjustment,
   the reconstruction untouched;
 * where k1 is real (−0.05, 8 px at the corners) the trial runs and keeps it, and k2 (absent)
-  is rejected by the score test.
+  is rejected by the score test;
+* at the rule's boundary (a k1 whose trial gains just over the 2 % RMSE it needs) the score test
+  lets the trial run at 0.3, 2 and 4 px of noise: under the Huber loss the score falls to ~0.3
+  of the decrease at 4 px, inside :data:`~worker.pipeline.sfm.selfcal.SCORE_MARGIN`.
 """
 
 from __future__ import annotations
@@ -71,3 +74,16 @@ def test_real_distortion_is_tried_and_kept() -> None:
     assert "k1 = -0.0" in choice.note and "kept" in choice.note
     assert "k2 not tried: the score test predicts" in choice.note, choice.note
     assert choice.recon.params[0] == pytest.approx(800.0, rel=0.003)
+
+
+@pytest.mark.parametrize(("noise_px", "k1"), [(0.3, -0.033), (2.0, -0.21), (4.0, -0.42)])
+def test_a_term_at_the_gain_boundary_is_still_tried(noise_px: float, k1: float) -> None:
+    scene = rising_orbit((0.0, 0.0), k=(k1, 0.0))
+    table = scene.tracks(noise_px=noise_px, seed=1)
+    recon = centred_start(scene, table)
+    before = float(np.sqrt(np.mean(recon.errors(table, recon.active_obs(table)) ** 2)))
+    choice = choose_distortion(table, recon, "auto", *ORBIT_SIZE, frozenset({"f"}), 0)
+    assert "k1" in choice.refine, choice.note
+    after = float(np.sqrt(np.mean(choice.recon.errors(table, choice.recon.active_obs(table)) ** 2)))
+    assert 0.02 <= 1.0 - after / before < 0.03, (before, after)  # the trial keeps it by a hair
+    assert choice.recon.params[3] == pytest.approx(k1, abs=0.01)

@@ -135,10 +135,14 @@ def search_focal(
 K_BOUND = 0.5
 """Bound on |k1|, |k2| in every adjustment."""
 
-SCORE_MARGIN = 3.0
+SCORE_MARGIN = 5.0
 """A radial term's trial adjustment is skipped when the score test (:func:`score_gain`) predicts
-less than 1/``SCORE_MARGIN`` of the cost decrease its RMSE-gain rule needs (templeRing: 0.67 %
-predicted, 0.64 % found by the trial, 3.96 % needed)."""
+less than 1/``SCORE_MARGIN`` of the decrease of the squared errors that its RMSE-gain rule needs.
+The score is the Huber cost's: with errors well inside the loss's scale it is the decrease itself
+(templeRing: 0.67 % predicted, 0.64 % found by the trial, 3.96 % needed); with errors a few times
+the scale it falls towards a quarter of it (the IRLS model doubles the curvature of the loss's
+linear part, and there |e| falls half as fast as e²: 0.36 of it at 2 px of noise, 0.29 at 4 px),
+so a fifth never skips a term the trial would keep."""
 
 
 @dataclass
@@ -187,7 +191,8 @@ def choose_distortion(
     run where the score test at the current optimum (:func:`~worker.pipeline.sfm.adjust.score_gain`,
     one linearisation) predicts less than 1/:data:`SCORE_MARGIN` of the decrease that ``min_gain``
     needs: the term is then rejected without it (on distortion-free footage the trial was a third
-    of a second of adjustment for a known "no")."""
+    of a second of adjustment for a known "no"). The score is a second-order prediction, not a
+    bound: the margin covers how far it falls short under the Huber loss."""
     r_max = image_radius(width, height, float(recon.params[0]))
     fov = float(np.degrees(2 * np.arctan(r_max)))
     if mode == "none":
