@@ -532,11 +532,12 @@ class BundleLayout:
         """Residuals at ``x`` and (when ``jac``) their Jacobian blocks per observation; ``at``: the
         residuals-only linearisation at this same ``x``, whose camera-frame points are reused."""
         params, rvecs, centres, dcda, points = self._unpack(x)
+        R = rotations_from_rvecs(rvecs)
         if at is not None:
             e, behind, xc, Rm = at.e, at.behind, at.xc, at.Rm
             rad = _radial(params, xc, jac)
         else:
-            Rm = rotations_from_rvecs(rvecs)[self.cam]
+            Rm = R[self.cam]
             xc = np.einsum("mij,mj->mi", Rm, points[self.pt] - centres[self.cam])
             rad = _radial(params, xc, jac)
             e = rad.uv - self.xy
@@ -545,12 +546,12 @@ class BundleLayout:
             return _Linearisation(e, behind, np.empty((0, 2, 0)), np.empty((0, 2, 6)), np.empty((0, 2, 3)), xc, Rm)
         # ∂e/∂r = ∂e/∂x_c · (−[x_c]_x J_l(r)): row a ↦ (x_c × a)ᵀ J_l
         Jc = np.empty((self.n_obs, 2, 6))
-        Jc[:, :, :3] = _cross_rows(xc, rad.d_xc) @ left_jacobians(rvecs)[self.cam]
-        Jp = rad.d_xc @ Rm  # ∂e/∂X = ∂e/∂x_c R, and ∂e/∂C = −∂e/∂X
+        Jc[:, :, :3] = self.camera_products(_cross_rows(xc, rad.d_xc), left_jacobians(rvecs))
+        Jp = self.camera_products(rad.d_xc, R)  # ∂e/∂X = ∂e/∂x_c R, and ∂e/∂C = −∂e/∂X
         Jc[:, :, 3:] = -Jp
         if self.scale_cam >= 0:
             s = self._scale_obs
-            Jc[s, :, 3:5] = Jc[s, :, 3:] @ dcda
+            Jc[s, :, 3:5] = (Jc[s, :, 3:].reshape(-1, 3) @ dcda).reshape(-1, 2, 2)
             Jc[s, :, 5] = 0.0
         Jc[self._held_obs] = 0.0
         return _Linearisation(e, behind, rad.d_params[:, :, self.free_intrinsics], Jc, Jp, xc, Rm)
@@ -577,6 +578,19 @@ class BundleLayout:
         indptr = np.arange(0, 6 * self.n_obs + 1, 3)
         points = sp.csr_matrix((lin.Jp.reshape(-1), indices, indptr), shape=(2 * self.n_obs, 3 * self.n_points))
         return sp.hstack([cams, points], format="csr")
+
+    def camera_products(self, a: NDArray[np.float64], mats: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(M, 2, j) products ``a[m] @ mats[cam[m]]`` of per-observation (M, 2, i) blocks ``a`` and
+        per-camera (C, i, j) matrices ``mats``: the rows sorted by camera, then one BLAS product
+        per observed camera. (NumPy's batched matmul makes one BLAS call, packing included, per
+        2 × i block: twice as slow for the same kernel, and so the same bits.)"""
+        rows = a[self._by_cam].reshape(-1, a.shape[2])
+        prod = np.empty((len(rows), mats.shape[2]))
+        for c, lo, hi in self._cam_spans:
+            np.matmul(rows[lo:hi], mats[c], out=prod[lo:hi])
+        out = np.empty((self.n_obs, 2, mats.shape[2]))
+        out[self._by_cam] = prod.reshape(self.n_obs, 2, -1)
+        return out
 
     def camera_gram(self, J: NDArray[np.float64]) -> NDArray[np.float64]:
         """(C, n, n) ``Σ_m J_mᵀ J_m`` over each camera's observations of per-observation (M, 2, n)
