@@ -6,7 +6,8 @@
   outliers: the same optimum (or a lower cost) in fewer steps, and nothing changes where it is off;
 * ``adjust(points_of=…)`` (local bundle adjustment over the points of the moving frames): the
   points seen by held frames alone stay, the moving poses come out as with every point;
-* the SIFT pair matching on worker threads returns what one thread returns;
+* the SIFT pair matching on worker threads returns what one thread returns, the pooled detections
+  with OpenCV's own threads off (and back on after; untouched in a forked child);
 * the Gauss–Newton model's decrease read off the solved system equals the one through ``J δ``;
 * ``sfm/parallel.py``'s forked map: the serial answer in order, a failed child's share redone here,
   and working inside a daemonic (billiard, Celery prefork) worker where ``multiprocessing`` refuses;
@@ -205,6 +206,36 @@ def test_threaded_sift_tracks_equal_one_thread(monkeypatch: pytest.MonkeyPatch) 
     assert len(one.track) > 200 and one.pairs == two.pairs
     for a, b in ((one.track, two.track), (one.frame, two.frame), (one.xy, two.xy)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_pooled_detections_turn_opencv_threads_off_and_back_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Detections on two worker threads run with OpenCV's own threads off and find what one
+    thread with them on finds; the count is restored after, and a forked child's is left alone."""
+    rng = np.random.default_rng(5)
+    images = {f: cv2.GaussianBlur(rng.integers(0, 255, (240, 320)).astype(np.uint8), (0, 0), 1.5) for f in range(4)}
+    seen: list[int] = []
+    detect = matching.SiftCache._detect
+
+    def spy(self: matching.SiftCache, gray: NDArray[np.uint8], n: int) -> matching.Features:
+        seen.append(cv2.getNumThreads())
+        return detect(self, gray, n)
+
+    monkeypatch.setattr(matching.SiftCache, "_detect", spy)
+    before = cv2.getNumThreads()
+    assert before > 1, "OpenCV runs single-threaded here: nothing to test"
+    pooled, alone = matching.SiftCache(images.__getitem__), matching.SiftCache(images.__getitem__)
+    pooled.prefetch(range(4), 300, threads=2)
+    assert seen == [1, 1, 1, 1] and cv2.getNumThreads() == before
+    seen.clear()
+    alone.prefetch(range(4), 300, threads=1)
+    assert seen == [before] * 4
+    for f in range(4):
+        np.testing.assert_array_equal(pooled.features(f, 300).xy, alone.features(f, 300).xy)
+        np.testing.assert_array_equal(pooled.features(f, 300).desc, alone.features(f, 300).desc)
+    seen.clear()
+    monkeypatch.setattr(parallel, "_forked_child", True)
+    matching.SiftCache(images.__getitem__).prefetch(range(4), 300, threads=2)
+    assert seen == [before] * 4
 
 
 def test_solved_model_decrease_equals_the_jacobian_one() -> None:

@@ -16,13 +16,16 @@ counts, and the results are gathered in input order, so the matches are the same
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.pipeline import threadpool
+from worker.pipeline.sfm.parallel import in_forked_child
 from worker.pipeline.threadpool import thread_map
 from worker.pipeline.track import (
     MIN_RANSAC_POINTS,
@@ -194,9 +197,31 @@ class SiftCache:
             gray = self._read(f)
             return gray, self._detect(gray, n)
 
-        for f, (gray, feat) in zip(todo, thread_map(task, todo, threads), strict=True):
+        pooled = len(todo) > 1 and (threadpool.THREADS if threads is None else threads) > 1
+        with opencv_single_threaded(pooled):
+            found = thread_map(task, todo, threads)
+        for f, (gray, feat) in zip(todo, found, strict=True):
             self._gray.setdefault(f, gray)
             self._store[(f, n)] = feat
+
+
+@contextmanager
+def opencv_single_threaded(active: bool = True) -> Iterator[None]:
+    """OpenCV's own worker threads off while the block runs (when ``active``) and restored after:
+    the SIFT detections already fill the cores from the worker threads, and inside each one
+    OpenCV's threads only add switching (templeRing's 27 key-frames: 3.79 → 3.58 CPU-s, 1.92 →
+    1.87 s on two threads). SIFT finds the same keypoints in the same order with any thread count.
+    Never in a child forked by ``sfm/parallel.py``
+    (:func:`~worker.pipeline.sfm.parallel.in_forked_child`)."""
+    if not active or in_forked_child():
+        yield
+        return
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,16 @@ log = logging.getLogger(__name__)
 _PR_SET_PDEATHSIG = 1
 
 
+_forked_child = False
+"""Set in a child forked by :func:`fork_map`."""
+
+
+def in_forked_child() -> bool:
+    """Whether this process is a child forked by :func:`fork_map` (where OpenCV's thread count
+    must stay as it is: ``cv2.setNumThreads`` waits there forever for the parent's pool threads)."""
+    return _forked_child
+
+
 def available() -> bool:
     """Whether this platform can fork (POSIX)."""
     return hasattr(os, "fork")
@@ -80,6 +90,8 @@ def _die_with_parent(parent: int) -> None:
 def _child(fn: Callable[[_T], _R], items: Sequence[_T], share: list[int], fd: int, parent: int) -> None:
     """Body of a forked child: its share's results (or the error's traceback) pickled into the
     open temporary file ``fd``; never returns."""
+    global _forked_child
+    _forked_child = True
     code = 0
     try:
         _die_with_parent(parent)
