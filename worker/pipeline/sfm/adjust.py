@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -153,6 +153,18 @@ def _problem(
     return _Built(problem, cam_frames, pt_tracks, fixed)
 
 
+def _at_rest(
+    table: TrackTable, recon: Reconstruction, refine: frozenset[str], fixed_frames: Iterable[int], **options: Any
+) -> tuple[BundleProblem, BundleOptions] | None:
+    """The bundle problem of the adjusted ``recon`` (every registered frame, the gauge of
+    :func:`adjust` with ``fixed_frames``) and the Huber options that free ``refine`` (and the
+    other ``options``), for the analyses at its optimum; None without observations."""
+    built = _problem(table, recon, None, fixed_frames, None)
+    if built is None:
+        return None
+    return built.problem, BundleOptions(refine=frozenset(refine), fixed_cameras=built.fixed, loss="huber", **options)
+
+
 def intrinsics_uncertainty(
     table: TrackTable,
     recon: Reconstruction,
@@ -164,14 +176,11 @@ def intrinsics_uncertainty(
     registered frame, the gauge of :func:`adjust` with ``fixed_frames``; see
     :func:`~worker.pipeline.sfm.bundle.intrinsics_covariance`); None without observations or when
     the normal equations are singular."""
-    built = _problem(table, recon, None, fixed_frames, None)
-    if built is None:
+    rest = _at_rest(table, recon, refine, fixed_frames, loss_scale_px=loss_scale_px)
+    if rest is None:
         return None
-    options = BundleOptions(
-        refine=frozenset(refine), fixed_cameras=built.fixed, loss="huber", loss_scale_px=loss_scale_px
-    )
     try:
-        return intrinsics_covariance(built.problem, options)
+        return intrinsics_covariance(*rest)
     except ValueError:
         return None
 
@@ -189,18 +198,11 @@ def score_gain(
     remove, to second order: the score test of
     :func:`~worker.pipeline.sfm.bundle.predicted_decrease`, one linearisation instead of an
     adjustment. None without observations or when the normal equations are singular."""
-    built = _problem(table, recon, None, fixed_frames, None)
-    if built is None:
+    rest = _at_rest(table, recon, refine, fixed_frames, loss_scale_px=loss_scale_px, k_bounds=k_bound)
+    if rest is None:
         return None
-    options = BundleOptions(
-        refine=frozenset(refine),
-        fixed_cameras=built.fixed,
-        loss="huber",
-        loss_scale_px=loss_scale_px,
-        k_bounds=k_bound,
-    )
     try:
-        cost, decrease = predicted_decrease(built.problem, options)
+        cost, decrease = predicted_decrease(*rest)
     except ValueError:
         return None
     return decrease / cost if cost > 0 else None
