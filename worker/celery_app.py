@@ -7,6 +7,7 @@ from __future__ import annotations
 from celery import Celery
 
 from backend.settings import Settings, get_settings
+from worker import fs_broker
 
 
 def broker_options(settings: Settings) -> dict[str, object]:
@@ -29,6 +30,7 @@ def broker_options(settings: Settings) -> dict[str, object]:
 def make_app(settings: Settings | None = None) -> Celery:
     """Build the Celery app from the service settings."""
     settings = settings or get_settings()
+    fs_broker.register()  # filesystem:// messages written whole (worker/fs_broker.py)
     app = Celery("apadana", broker=settings.broker_url, include=["worker.tasks"])
     app.conf.update(
         task_serializer="json",
