@@ -141,7 +141,7 @@ less than 1/``SCORE_MARGIN`` of the decrease of the squared errors that its RMSE
 The score is the Huber cost's: with errors well inside the loss's scale it is the decrease itself
 (templeRing: 0.67 % predicted, 0.64 % found by the trial, 3.96 % needed); with errors a few times
 the scale it falls towards a quarter of it (the IRLS model doubles the curvature of the loss's
-linear part, and there |e| falls half as fast as e²: 0.36 of it at 2 px of noise, 0.29 at 4 px),
+linear part, and there |e| falls half as fast as e²: 0.36 of it at 2 px of noise, 0.26–0.29 at 4 px),
 so a fifth never skips a term the trial would keep."""
 
 
